@@ -1,0 +1,24 @@
+# Two entry points: `make run` (the main job) and `make test` (the test suite).
+# Each creates .venv and installs what it needs; the CPU build of torch is installed first so a
+# bare torch requirement does not pull a multi-GB CUDA build.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+TORCH_CPU ?= torch==2.13.0
+
+$(BIN)/.installed: pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install -q "$(TORCH_CPU)"
+	$(BIN)/python -m pip install -q -e ".[test]"
+	touch $@
+
+install: $(BIN)/.installed
+
+run: install
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/mixline play --random --out runs/play/random.mp4
+
+test: install
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -m pytest -q
+
+.PHONY: install run test

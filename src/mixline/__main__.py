@@ -1,0 +1,5 @@
+import sys
+
+from mixline.cli import main
+
+sys.exit(main())

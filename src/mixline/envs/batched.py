@@ -1,0 +1,103 @@
+"""`BatchedEnv`: the torch env API over a task and a backend, with auto-reset.
+
+step(actions) -> (obs, reward, terminated, truncated, info), all leading size num_envs. Envs that
+finish are reset inside the same call; their last observation is in info["final_obs"] (rows where
+info["done"] is set), so value bootstrapping at time-outs sees the true final state.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mixline.tasks.base import Task
+
+
+class BatchedEnv:
+    def __init__(self, task: Task, backend, seed: int = 0, name: str = ""):
+        self.task = task
+        self.backend = backend
+        self.name = name
+        self.num_envs = backend.num_envs
+        self.obs_dim = task.obs_dim
+        self.action_dim = task.action_dim
+        self.device = backend.device
+        self.episode_length = task.episode_length
+        self.generator = torch.Generator(device=self.device)
+        self.seed(seed)
+        n = self.num_envs
+        self.episode_step = torch.zeros(n, dtype=torch.long, device=self.device)
+        self.episode_return = torch.zeros(n, dtype=torch.float32, device=self.device)
+        self._obs = None
+
+    # -- public API -------------------------------------------------------------------------
+    @property
+    def mj_model(self):
+        return self.backend.model
+
+    def seed(self, seed: int) -> None:
+        self.generator.manual_seed(int(seed))
+
+    def reset(self, seed: int | None = None) -> torch.Tensor:
+        if seed is not None:
+            self.seed(seed)
+        all_ids = torch.arange(self.num_envs, device=self.device)
+        self.task.reset(all_ids, self.generator)
+        self.episode_step.zero_()
+        self.episode_return.zero_()
+        self._obs = self.task.observe()
+        return self._obs.clone()
+
+    def step(self, actions: torch.Tensor):
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        actions = self._check_actions(actions)
+        self.task.apply_actions(actions)
+        self.backend.step()
+        obs = self.task.observe()
+        res = self.task.evaluate()
+        self.episode_step += 1
+        self.episode_return += res.reward
+        terminated = res.terminated
+        truncated = (self.episode_step >= self.episode_length) & ~terminated
+        done = terminated | truncated
+        info = {"reward_terms": res.terms, "success": res.success, "done": done, **res.extras}
+        if bool(done.any()):
+            ids = torch.nonzero(done).squeeze(1)
+            info["final_obs"] = obs.clone()
+            info["episode"] = {"return": self.episode_return[ids].clone(),
+                               "length": self.episode_step[ids].clone(), "env_ids": ids,
+                               "success": res.success[ids].clone()}
+            self.task.reset(ids, self.generator)
+            self.episode_step[ids] = 0
+            self.episode_return[ids] = 0
+            obs[ids] = self.task.observe()[ids]
+        self._obs = obs
+        return obs.clone(), res.reward, terminated, truncated, info
+
+    def get_physics_state(self, env_ids) -> np.ndarray:
+        """Full physics state (mujoco mjSTATE_FULLPHYSICS layout) of the chosen envs, (len, nstate)."""
+        return self.backend.get_state(env_ids)
+
+    def set_physics_state(self, env_ids, states: np.ndarray) -> None:
+        self.backend.set_state(env_ids, states)
+        self._obs = self.task.observe()
+
+    def close(self) -> None:
+        self.backend.close()
+
+    # -- validation -------------------------------------------------------------------------
+    def _check_actions(self, actions) -> torch.Tensor:
+        if not isinstance(actions, torch.Tensor):
+            raise TypeError(f"actions must be a torch.Tensor of shape ({self.num_envs}, {self.action_dim}), "
+                            f"got {type(actions).__name__}")
+        if actions.shape != (self.num_envs, self.action_dim):
+            raise ValueError(f"actions must have shape ({self.num_envs}, {self.action_dim}), "
+                             f"got {tuple(actions.shape)}")
+        if not actions.is_floating_point():
+            raise TypeError(f"actions must be floating point, got {actions.dtype}")
+        if actions.device != self.device:
+            raise ValueError(f"actions are on {actions.device}, the env runs on {self.device}")
+        if not bool(torch.isfinite(actions).all()):
+            bad = torch.nonzero(~torch.isfinite(actions).all(dim=1)).squeeze(1)[:8].tolist()
+            raise ValueError(f"actions contain NaN or inf (env rows {bad})")
+        return actions.clamp(-1.0, 1.0)

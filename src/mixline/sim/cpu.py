@@ -1,0 +1,135 @@
+"""Batched CPU backend: N independent MuJoCo worlds stepped by a pool of threads.
+
+MuJoCo's Python bindings release the GIL inside `mj_step`, so T threads step T disjoint chunks of
+worlds in parallel. Per control step each world costs one `mj_step(nstep=substeps)` call plus a few
+array copies into shared numpy buffers, which torch sees without copies (`torch.from_numpy`).
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import mujoco
+import numpy as np
+import torch
+
+FULL_PHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+def default_threads() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+class CpuBackend:
+    """Owns N `MjData` copies of one model and the torch-visible buffers of their state.
+
+    Buffers (leading dim N, float64, shared with numpy): `qpos, qvel, ctrl, site_xpos, site_xmat,
+    sensordata`. `ctrl` is read at every `step()`; the others are written after it.
+    """
+
+    device = torch.device("cpu")
+
+    def __init__(self, model: mujoco.MjModel, num_envs: int, substeps: int, num_threads: int | None = None):
+        if num_envs <= 0:
+            raise ValueError(f"num_envs must be positive, got {num_envs}")
+        if substeps <= 0:
+            raise ValueError(f"substeps must be positive, got {substeps}")
+        self.model = model
+        self.num_envs = num_envs
+        self.substeps = substeps
+        self.num_threads = min(num_threads or default_threads(), num_envs)
+        self.datas = [mujoco.MjData(model) for _ in range(num_envs)]
+        self.state_size = mujoco.mj_stateSize(model, FULL_PHYSICS)
+        m = model
+        self._np = {
+            "qpos": np.zeros((num_envs, m.nq)),
+            "qvel": np.zeros((num_envs, m.nv)),
+            "ctrl": np.zeros((num_envs, m.nu)),
+            "site_xpos": np.zeros((num_envs, m.nsite, 3)),
+            "site_xmat": np.zeros((num_envs, m.nsite, 9)),
+            "sensordata": np.zeros((num_envs, m.nsensordata)),
+            "warnings": np.zeros(num_envs, dtype=np.int64),
+        }
+        for name, arr in self._np.items():
+            setattr(self, name, torch.from_numpy(arr))
+        self._chunks = [c for c in np.array_split(np.arange(num_envs), self.num_threads) if len(c)]
+        self._pool = ThreadPoolExecutor(self.num_threads) if self.num_threads > 1 else None
+        for d in self.datas:
+            mujoco.mj_forward(m, d)
+        self._gather(np.arange(num_envs))
+
+    # -- hot path ---------------------------------------------------------------------------
+    def _gather(self, ids) -> None:
+        b = self._np
+        for i in ids:
+            d = self.datas[i]
+            b["qpos"][i] = d.qpos
+            b["qvel"][i] = d.qvel
+            b["site_xpos"][i] = d.site_xpos
+            b["site_xmat"][i] = d.site_xmat
+            b["sensordata"][i] = d.sensordata
+            b["warnings"][i] = d.warning.number.sum()
+
+    def _step_chunk(self, ids) -> None:
+        m, ctrl, n = self.model, self._np["ctrl"], self.substeps
+        for i in ids:
+            d = self.datas[i]
+            d.ctrl[:] = ctrl[i]
+            mujoco.mj_step(m, d, n)
+            # mj_step leaves positions-dependent quantities at the start of its last substep;
+            # refresh the kinematics so site poses match the returned qpos.
+            mujoco.mj_kinematics(m, d)
+        self._gather(ids)
+
+    def step(self) -> None:
+        if self._pool is None:
+            self._step_chunk(self._chunks[0])
+        else:
+            for f in [self._pool.submit(self._step_chunk, c) for c in self._chunks]:
+                f.result()
+
+    # -- resets and state -------------------------------------------------------------------
+    def reset_to(self, env_ids, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray) -> None:
+        """Fresh worlds (time 0, no warm start) at the given joint state and controls."""
+        m = self.model
+        for k, i in enumerate(_as_ids(env_ids)):
+            d = self.datas[i]
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = qpos[k]
+            d.qvel[:] = qvel[k]
+            d.ctrl[:] = ctrl[k]
+            mujoco.mj_forward(m, d)
+            self._np["ctrl"][i] = ctrl[k]
+        self._gather(_as_ids(env_ids))
+
+    def get_state(self, env_ids) -> np.ndarray:
+        ids = _as_ids(env_ids)
+        out = np.empty((len(ids), self.state_size))
+        for k, i in enumerate(ids):
+            mujoco.mj_getState(self.model, self.datas[i], out[k], FULL_PHYSICS)
+        return out
+
+    def set_state(self, env_ids, states: np.ndarray) -> None:
+        ids = _as_ids(env_ids)
+        states = np.asarray(states, dtype=np.float64)
+        if states.shape != (len(ids), self.state_size):
+            raise ValueError(f"physics states must have shape ({len(ids)}, {self.state_size}) "
+                             f"(mjSTATE_FULLPHYSICS of this model), got {states.shape}")
+        m = self.model
+        for k, i in enumerate(ids):
+            d = self.datas[i]
+            mujoco.mj_resetData(m, d)
+            mujoco.mj_setState(m, d, states[k], FULL_PHYSICS)
+            mujoco.mj_forward(m, d)
+        self._gather(ids)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
+def _as_ids(env_ids) -> np.ndarray:
+    if isinstance(env_ids, torch.Tensor):
+        env_ids = env_ids.detach().cpu().numpy()
+    return np.asarray(env_ids, dtype=np.int64).reshape(-1)

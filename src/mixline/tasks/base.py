@@ -1,0 +1,39 @@
+"""The contract between a batched task and `BatchedEnv`.
+
+A task turns backend buffers into observations, rewards and terminations and owns its resets and
+action mapping. All methods work on whole batches of torch tensors; nothing loops over envs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class StepResult:
+    reward: torch.Tensor  # (N,) float32, weighted sum of the terms
+    terminated: torch.Tensor  # (N,) bool: failure or success end, not a time-out
+    success: torch.Tensor  # (N,) bool
+    terms: dict[str, torch.Tensor] = field(default_factory=dict)  # weighted per-term rewards (N,)
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)
+
+
+class Task:
+    """Subclasses set `obs_dim`, `action_dim`, `episode_length`, `backend` and implement the rest."""
+
+    obs_dim: int
+    action_dim: int
+    episode_length: int
+
+    def reset(self, env_ids: torch.Tensor, generator: torch.Generator) -> None:
+        raise NotImplementedError
+
+    def apply_actions(self, actions: torch.Tensor) -> None:
+        raise NotImplementedError
+
+    def observe(self) -> torch.Tensor:
+        raise NotImplementedError
+
+    def evaluate(self) -> StepResult:
+        raise NotImplementedError

@@ -1,0 +1,42 @@
+"""Configuration of the coffee-stirring tasks (every key overridable via make_env / --set)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from mixline.config import require
+
+Stage = Literal["grasp_lift", "insert", "stir", "full"]
+
+
+@dataclass(frozen=True)
+class CoffeeConfig:
+    stage: Stage = "grasp_lift"
+    episode_length: int = 500  # control steps (60 Hz): ~8.3 s
+    control_dt: float = 1.0 / 60.0
+    substeps: int = 4  # physics steps per control step: 240 Hz physics
+    # Relative joint-target control (reference): target += speed_scale * dt * action * action_scale.
+    action_scale: float = 7.5
+    arm_speed_scale: float = 1.0
+    finger_speed_scale: float = 0.1
+    joint_noise: float = 0.05  # uniform reset noise on the default arm pose, rad
+    obs_clip: float = 5.0
+    num_threads: int = 0  # physics threads; 0 = all cores available to the process
+
+    def validate(self) -> None:
+        require(self.episode_length > 0, f"config key 'episode_length' must be > 0, got {self.episode_length}")
+        require(self.control_dt > 0, f"config key 'control_dt' must be > 0, got {self.control_dt}")
+        require(self.substeps > 0, f"config key 'substeps' must be > 0, got {self.substeps}")
+        require(self.action_scale > 0, f"config key 'action_scale' must be > 0, got {self.action_scale}")
+        require(self.joint_noise >= 0, f"config key 'joint_noise' must be >= 0, got {self.joint_noise}")
+        require(self.obs_clip > 0, f"config key 'obs_clip' must be > 0, got {self.obs_clip}")
+        require(self.num_threads >= 0, f"config key 'num_threads' must be >= 0, got {self.num_threads}")
+
+
+# Episode lengths per stage (control steps); the full task gets the three stages' budgets.
+STAGE_DEFAULTS: dict[str, dict] = {
+    "grasp_lift": {"stage": "grasp_lift", "episode_length": 500},
+    "insert": {"stage": "insert", "episode_length": 300},
+    "stir": {"stage": "stir", "episode_length": 400},
+    "full": {"stage": "full", "episode_length": 1200},
+}
