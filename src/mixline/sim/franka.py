@@ -38,9 +38,11 @@ FINGER_MAX = 0.04  # each finger, metres
 FINGER_FORCE = 70.0  # N, continuous grasp force
 
 # PD gains of the position servos (reference: arm 400 / 80; PhysX finger gains are far too stiff
-# for MuJoCo, so the fingers get a servo that saturates at the gripper's rated force).
+# for MuJoCo, so the fingers get a servo that saturates at the gripper's rated force; position
+# stiffness is integrated explicitly, so the servo's natural frequency must suit the 240 Hz step).
 ARM_KP, ARM_KV = 400.0, 80.0
-FINGER_KP, FINGER_KV = 2000.0, 40.0
+FINGER_KP, FINGER_KV = 1000.0, 40.0
+FINGER_ARMATURE = 0.1  # sqrt(kp / (m + armature)) * dt must stay well below 1: kp is explicit
 ARM_ARMATURE = 0.1  # reflected rotor inertia; keeps the stiff servos stable at 240 Hz
 
 # Collision capsules per link in its DH frame: (from, to, radius). Rough hulls of the real links.
@@ -100,7 +102,7 @@ def panda_body_xml(prefix: str, pos, quat, material: str = "panda_white") -> str
     for side, sign in (("left", 1), ("right", -1)):
         out.append(f'<body name="{prefix}finger_{side}" pos="0 0 {FINGER_ORIGIN}" gravcomp="1">')
         out.append(f'<joint name="{prefix}finger_{side}" type="slide" axis="0 {sign} 0" range="0 {FINGER_MAX}" '
-                   f'damping="2" armature="0.01"/>')
+                   f'damping="2" armature="{FINGER_ARMATURE}"/>')
         # Outer finger body, then a high-friction pad whose inner face sits exactly at the joint value.
         out.append(f'<geom name="{prefix}finger_{side}_c" type="box" size="0.009 0.006 0.026" '
                    f'pos="0 {sign * 0.012} 0.026" mass="{FINGER_MASS * 0.7:.4f}" material="panda_dark"/>')

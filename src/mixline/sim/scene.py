@@ -55,14 +55,15 @@ CUP_ARM_HOME = (0.0, -0.232, 0.0, -2.712, 0.0, 3.004, 0.785, 0.04, 0.04)
 
 @dataclass(frozen=True)
 class PhysicsOptions:
-    """Solver settings. 240 Hz physics with 4 substeps per 60 Hz control step: the stiff finger
-    servos and thin spoon handle need a small step; Newton with elliptic cones and impratio 10
-    keeps grasped objects from creeping out of the fingers (pyramidal cones let them slip)."""
+    """Solver settings. 240 Hz physics with 4 substeps per 60 Hz control step: the finger servos
+    and the thin spoon handle need a small step. Newton with pyramidal friction cones: measured in
+    tests/test_grasp_physics.py, elliptic cones (impratio 10) let the squeezed 41 g spoon squirt out
+    of the pads, while pyramidal cones hold both objects through a 15 cm lift (and are cheaper)."""
 
     timestep: float = 1.0 / 240.0
     iterations: int = 20
     ls_iterations: int = 10
-    cone: str = "elliptic"
+    cone: str = "pyramidal"
     impratio: float = 10.0
     noslip_iterations: int = 0
 
@@ -124,7 +125,8 @@ def coffee_scene_xml(physics: PhysicsOptions = PhysicsOptions()) -> str:
     <flag multiccd="enable"/>
   </option>
   <size memory="4M"/>
-  <visual><global offwidth="1280" offheight="960"/><quality shadowsize="2048"/></visual>
+  <visual><global offwidth="1280" offheight="960"/><quality shadowsize="2048"/>
+    <headlight ambient="0.2 0.2 0.2" diffuse="0.25 0.25 0.25" specular="0.1 0.1 0.1"/></visual>
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.32 0.34 0.36" rgb2="0.26 0.28 0.30" width="256" height="256"/>
     <texture name="wood" type="2d" builtin="flat" rgb1="0.55 0.40 0.26" width="8" height="8"/>
@@ -141,8 +143,8 @@ def coffee_scene_xml(physics: PhysicsOptions = PhysicsOptions()) -> str:
   <worldbody>
     <light pos="0.4 0 2.0" dir="0 0 -1" directional="true" diffuse="0.7 0.7 0.7" castshadow="true"/>
     <light pos="-1 -1 1.5" dir="1 1 -1" diffuse="0.3 0.3 0.3" castshadow="false"/>
-    <camera name="front" pos="1.45 -0.9 0.85" xyaxes="0.55 0.835 0 -0.33 0.22 0.92"/>
-    <camera name="top" pos="0.45 0 1.4" xyaxes="0 1 0 -1 0 0"/>
+    <camera name="front" pos="1.45 -0.25 0.98" xyaxes="0.212 0.977 0 -0.489 0.106 0.866" fovy="43"/>
+    <camera name="top" pos="0.3 0 2.1" xyaxes="0 1 0 -1 0 0" fovy="40"/>
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 {-TABLE_HEIGHT}" material="floor"/>
     <geom name="table" type="box" size="{franka._fmt(TABLE_HALF)}" pos="{franka._fmt(TABLE_POS)}" material="table"/>
     <geom name="spoon_rest" type="box" size="{franka._fmt(SPOON_REST_HALF)}" pos="{franka._fmt(SPOON_REST_POS)}" material="shelf"/>

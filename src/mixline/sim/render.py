@@ -1,0 +1,88 @@
+"""Offscreen RGB frames of one world of a `BatchedEnv` (CPU backend), via `mujoco.Renderer`.
+
+MuJoCo picks its GL backend once, when `mujoco` is first imported (it reads MUJOCO_GL then), and
+the default (GLFW) needs a display. We default MUJOCO_GL to "egl" here; if `mujoco` was already
+imported without MUJOCO_GL set, `_use_egl_if_unset()` switches the renderer's context class to EGL.
+Entry points that render (`mixline play`) also set the variable before anything imports mujoco.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402  (must come after MUJOCO_GL is set)
+import numpy as np  # noqa: E402
+
+
+class RenderUnavailable(RuntimeError):
+    """No offscreen GL context could be created (e.g. no EGL driver)."""
+
+
+def _use_egl_if_unset() -> None:
+    from mujoco.rendering.classic import gl_context
+
+    # _MUJOCO_GL is what mujoco saw at import; "" means it fell back to GLFW.
+    if (sys.platform.startswith("linux") and getattr(gl_context, "_MUJOCO_GL", None) == ""
+            and os.environ.get("MUJOCO_GL", "").lower() == "egl"):
+        from mujoco.egl import GLContext
+        gl_context.GLContext = GLContext  # mujoco.Renderer looks this up at construction
+
+
+class Renderer:
+    """Reusable offscreen renderer. The GL context is created on first use and re-created only
+    when the model or the image size changes; call `close()` (or use as a context manager).
+    GL contexts are bound to a thread: render from the thread that created it."""
+
+    def __init__(self):
+        self._r: mujoco.Renderer | None = None
+        self._key = None
+
+    def render(self, env, env_id: int = 0, camera: str = "front", width: int = 640,
+               height: int = 480) -> np.ndarray:
+        """RGB frame (height, width, 3) uint8 of world `env_id` of `env` seen from `camera`."""
+        datas = getattr(env.backend, "datas", None)
+        if datas is None:
+            raise RenderUnavailable(f"rendering needs the CPU backend (got {type(env.backend).__name__})")
+        if not 0 <= env_id < len(datas):
+            raise IndexError(f"env_id {env_id} out of range [0, {len(datas)})")
+        return self.render_data(env.backend.model, datas[env_id], camera, width, height)
+
+    def render_data(self, model: mujoco.MjModel, data: mujoco.MjData, camera: str = "front",
+                    width: int = 640, height: int = 480) -> np.ndarray:
+        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+            names = [model.camera(i).name for i in range(model.ncam)]
+            raise ValueError(f"unknown camera '{camera}' (known: {', '.join(names)})")
+        gw, gh = model.vis.global_.offwidth, model.vis.global_.offheight
+        if not (0 < width <= gw and 0 < height <= gh):
+            raise ValueError(f"image size {width}x{height} must be positive and within the model's "
+                             f"offscreen buffer {gw}x{gh}")
+        r = self._renderer(model, width, height)
+        r.update_scene(data, camera=camera)
+        return r.render()
+
+    def _renderer(self, model, width, height) -> mujoco.Renderer:
+        key = (id(model), width, height)
+        if self._r is None or self._key != key:
+            self.close()
+            _use_egl_if_unset()
+            try:
+                self._r = mujoco.Renderer(model, height=height, width=width)
+            except Exception as err:  # ImportError / FatalError / GLError, depending on the backend
+                raise RenderUnavailable(f"cannot create an offscreen GL context "
+                                        f"(MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}") from err
+            self._key = key
+        return self._r
+
+    def close(self) -> None:
+        if self._r is not None:
+            self._r.close()
+            self._r = None
+            self._key = None
+
+    def __enter__(self) -> "Renderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
