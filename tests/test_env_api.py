@@ -1,0 +1,151 @@
+"""The batched env API: shapes, the 74-entry observation, action mapping, seeding, resets, errors."""
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+import mixline
+from mixline.config import ConfigError
+from mixline.tasks.coffee import OBS_LAYOUT
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = mixline.make_env("coffee/grasp_lift", num_envs=4, seed=0, num_threads=2)
+    yield e
+    e.close()
+
+
+def rand_actions(n, steps, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand((steps, n, 18), generator=g) * 2 - 1
+
+
+def test_shapes_dtypes_and_info(env):
+    obs = env.reset()
+    assert (env.num_envs, env.obs_dim, env.action_dim) == (4, 74, 18)
+    assert obs.shape == (4, 74) and obs.dtype == torch.float32 and obs.device == env.device
+    obs, rew, term, trunc, info = env.step(torch.zeros(4, 18))
+    assert rew.shape == (4,) and term.dtype == torch.bool and trunc.dtype == torch.bool
+    assert info["success"].shape == (4,)
+    assert isinstance(env.mj_model, mujoco.MjModel)
+
+
+def test_observation_layout_matches_simulator_state(env):
+    env.reset()
+    obs, *_ = env.step(rand_actions(4, 1)[0])
+    m, d = env.mj_model, env.backend.datas[2]
+    o = obs[2].double()
+    sl = lambda k: slice(*OBS_LAYOUT[k])  # noqa: E731
+    assert sum(b - a for a, b in OBS_LAYOUT.values()) == 74
+    arm_q = [d.joint(f"{arm}{j}").qpos[0] for arm in ("spoon_arm/", "cup_arm/")
+             for j in [f"joint{i}" for i in range(1, 8)] + ["finger_left", "finger_right"]]
+    np.testing.assert_allclose(o[sl("spoon_arm_q")], arm_q[:9], atol=1e-6)
+    np.testing.assert_allclose(o[sl("cup_arm_q")], arm_q[9:], atol=1e-6)
+    lo, hi = m.jnt_range[[m.joint("spoon_arm/joint1").id]][0]
+    np.testing.assert_allclose(o[0], 2 * (arm_q[0] - lo) / (hi - lo) - 1, atol=1e-6)
+    np.testing.assert_allclose(o[sl("spoon_pos")], d.body("spoon").xpos, atol=1e-6)
+    np.testing.assert_allclose(o[sl("cup_quat")], d.body("cup").xquat, atol=1e-6)
+    np.testing.assert_allclose(o[sl("spoon_to_spoon_gripper")],
+                               d.site("spoon_grasp").xpos - d.site("spoon_arm/grip").xpos, atol=1e-6)
+    dof = [m.joint(f"cup_arm/joint{i}").dofadr[0] for i in range(1, 8)]
+    np.testing.assert_allclose(o[sl("cup_arm_qd")][:7], 0.1 * d.qvel[dof], atol=1e-6)
+    assert o.abs().max() <= 5.0
+
+
+def test_relative_joint_target_control_and_clamping():
+    env = mixline.make_env("coffee/grasp_lift", num_envs=2, seed=1)
+    env.reset()
+    t0 = env.task.targets.clone()
+    a = torch.zeros(2, 18)
+    a[0, 0], a[1, 7] = 1.0, -1.0  # spoon joint1 up at full speed; env 1 closes a finger
+    env.step(a)
+    dt, scale = 1 / 60, 7.5
+    assert env.backend.ctrl[0, 0].item() == pytest.approx(t0[0, 0].item() + dt * scale * 1.0)
+    assert env.backend.ctrl[1, 7].item() == pytest.approx(t0[1, 7].item() - 0.1 * dt * scale)
+    assert torch.equal(env.backend.ctrl[0, 1:], t0[0, 1:])
+    for _ in range(40):  # saturating actions: targets stop at the joint limits
+        env.step(torch.ones(2, 18) * 5)  # out-of-range actions are clipped to [-1, 1]
+    assert torch.allclose(env.backend.ctrl, env.task.q_high.expand(2, 18))
+    env.close()
+
+
+def test_same_seed_same_rollout_different_seed_differs():
+    acts = rand_actions(3, 30, seed=5)
+
+    def rollout(seed, threads):
+        e = mixline.make_env("coffee/grasp_lift", num_envs=3, seed=seed, num_threads=threads)
+        out = [e.reset()] + [e.step(a)[0] for a in acts]
+        e.close()
+        return torch.stack(out)
+
+    a, b = rollout(7, 1), rollout(7, 2)
+    assert torch.equal(a, b)  # identical across runs and thread counts
+    assert not torch.allclose(a[0], rollout(8, 1)[0])
+
+
+def test_time_limit_truncates_and_auto_resets():
+    env = mixline.make_env("coffee/grasp_lift", num_envs=2, seed=0, episode_length=5)
+    env.reset()
+    acts = rand_actions(2, 5)
+    for k in range(5):
+        obs, rew, term, trunc, info = env.step(acts[k])
+        assert bool(trunc.all()) == (k == 4)
+    assert not term.any()
+    final = info["final_obs"]
+    assert not torch.allclose(final, obs)
+    assert torch.equal(obs[:, 18:27], torch.zeros(2, 9))  # fresh episode: arms at rest
+    assert torch.equal(info["episode"]["length"], torch.tensor([5, 5]))
+    assert int(env.episode_step.max()) == 0
+    env.close()
+
+
+def test_physics_state_round_trip_reproduces_the_future():
+    a_env = mixline.make_env("coffee/grasp_lift", num_envs=2, seed=3)
+    b_env = mixline.make_env("coffee/grasp_lift", num_envs=2, seed=99)
+    a_env.reset(), b_env.reset()
+    acts = rand_actions(2, 20, seed=2)
+    for k in range(10):
+        a_env.step(acts[k])
+    state = a_env.get_physics_state([0, 1])
+    assert state.shape == (2, mujoco.mj_stateSize(a_env.mj_model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+    b_env.set_physics_state([0, 1], state)
+    b_env.task.targets[:] = a_env.task.targets  # the controller's targets are not physics state
+    for k in range(10, 20):
+        oa, *_ = a_env.step(acts[k])
+        ob, *_ = b_env.step(acts[k])
+    assert torch.equal(oa, ob)
+    with pytest.raises(ValueError, match="shape"):
+        b_env.set_physics_state([0], state)
+    a_env.close(), b_env.close()
+
+
+def test_bad_input_is_a_clear_error(env):
+    env.reset()
+    with pytest.raises(ValueError, match=r"shape \(4, 18\)"):
+        env.step(torch.zeros(4, 17))
+    with pytest.raises(ValueError, match="NaN"):
+        bad = torch.zeros(4, 18)
+        bad[1, 3] = float("nan")
+        env.step(bad)
+    with pytest.raises(TypeError, match="floating"):
+        env.step(torch.zeros(4, 18, dtype=torch.int64))
+    with pytest.raises(TypeError, match="torch.Tensor"):
+        env.step(np.zeros((4, 18)))
+    with pytest.raises(ConfigError, match="did you mean 'coffee/grasp_lift'"):
+        mixline.make_env("coffee/grasp_lfit", 2)
+    with pytest.raises(ConfigError, match="did you mean 'episode_length'"):
+        mixline.make_env("coffee/grasp_lift", 2, episode_lenght=3)
+    with pytest.raises(ConfigError, match="num_envs"):
+        mixline.make_env("coffee/grasp_lift", 0)
+    with pytest.raises(ConfigError, match="episode_length"):
+        mixline.make_env("coffee/grasp_lift", 2, episode_length=-1)
+    with pytest.raises(ConfigError, match="device"):
+        mixline.make_env("coffee/grasp_lift", 2, device="cuda")
+
+
+@pytest.mark.parametrize("name", ["coffee/insert", "coffee/stir", "coffee/full"])
+def test_all_coffee_tasks_share_the_interface(name):
+    e = mixline.make_env(name, num_envs=2)
+    assert e.reset().shape == (2, 74) and e.action_dim == 18
+    e.close()
