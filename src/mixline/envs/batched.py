@@ -82,7 +82,17 @@ class BatchedEnv:
         self.backend.set_state(env_ids, states)
         self._obs = self.task.observe()
 
+    def render(self, env_id: int = 0, camera: str = "front", width: int = 640, height: int = 480):
+        """RGB frame (height, width, 3) uint8 of one env, rendered offscreen (EGL by default)."""
+        if getattr(self, "_renderer", None) is None:
+            from mixline.sim.render import Renderer
+            self._renderer = Renderer()
+        return self._renderer.render(self, env_id, camera, width, height)
+
     def close(self) -> None:
+        if getattr(self, "_renderer", None) is not None:
+            self._renderer.close()
+            self._renderer = None
         self.backend.close()
 
     # -- validation -------------------------------------------------------------------------

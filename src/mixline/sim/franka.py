@@ -77,7 +77,7 @@ def arm_joint_names(prefix: str) -> list[str]:
 def panda_body_xml(prefix: str, pos, quat, material: str = "panda_white") -> str:
     """The kinematic tree of one Panda, mounted at `pos` with orientation `quat` (w, x, y, z)."""
     out = [f'<body name="{prefix}link0" pos="{_fmt(pos)}" quat="{_fmt(quat)}">',
-           f'<geom name="{prefix}base" type="capsule" fromto="-0.04 0 0.02 -0.04 0 0.15" size="0.07" '
+           f'<geom name="{prefix}base" type="capsule" fromto="-0.04 0 0.07 -0.04 0 0.15" size="0.07" '
            f'material="{material}" mass="2.8"/>']
     closing = ["</body>"]
     for i, (a, d, alpha) in enumerate(DH):

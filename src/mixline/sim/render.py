@@ -1,19 +1,19 @@
 """Offscreen RGB frames of one world of a `BatchedEnv` (CPU backend), via `mujoco.Renderer`.
 
-MuJoCo picks its GL backend once, when `mujoco` is first imported (it reads MUJOCO_GL then), and
-the default (GLFW) needs a display. We default MUJOCO_GL to "egl" here; if `mujoco` was already
-imported without MUJOCO_GL set, `_use_egl_if_unset()` switches the renderer's context class to EGL.
-Entry points that render (`mixline play`) also set the variable before anything imports mujoco.
+GL backend: MuJoCo reads MUJOCO_GL once, inside `import mujoco`, and with MUJOCO_GL unset it picks
+GLFW, which needs a display. Setting MUJOCO_GL=egl before that import is not safe as a default:
+where libEGL is missing, `import mujoco` itself then dies (AttributeError from PyOpenGL, which
+mujoco does not catch), taking every command down with it. So nothing here sets the variable;
+when the user left it unset, the renderer switches mujoco's context class to EGL on first use,
+where a failure only means `RenderUnavailable`. An explicit MUJOCO_GL (egl/osmesa/glfw) is obeyed.
 """
 from __future__ import annotations
 
 import os
 import sys
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import mujoco  # noqa: E402  (must come after MUJOCO_GL is set)
-import numpy as np  # noqa: E402
+import mujoco
+import numpy as np
 
 
 class RenderUnavailable(RuntimeError):
@@ -23,10 +23,10 @@ class RenderUnavailable(RuntimeError):
 def _use_egl_if_unset() -> None:
     from mujoco.rendering.classic import gl_context
 
-    # _MUJOCO_GL is what mujoco saw at import; "" means it fell back to GLFW.
-    if (sys.platform.startswith("linux") and getattr(gl_context, "_MUJOCO_GL", None) == ""
-            and os.environ.get("MUJOCO_GL", "").lower() == "egl"):
-        from mujoco.egl import GLContext
+    # _MUJOCO_GL is the value mujoco saw at import; "" means unset (it fell back to GLFW).
+    if sys.platform.startswith("linux") and getattr(gl_context, "_MUJOCO_GL", None) == "":
+        from mujoco.egl import GLContext  # raises (not only ImportError) where EGL is missing
+
         gl_context.GLContext = GLContext  # mujoco.Renderer looks this up at construction
 
 
@@ -66,12 +66,12 @@ class Renderer:
         key = (id(model), width, height)
         if self._r is None or self._key != key:
             self.close()
-            _use_egl_if_unset()
             try:
+                _use_egl_if_unset()
                 self._r = mujoco.Renderer(model, height=height, width=width)
-            except Exception as err:  # ImportError / FatalError / GLError, depending on the backend
-                raise RenderUnavailable(f"cannot create an offscreen GL context "
-                                        f"(MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}") from err
+            except Exception as err:  # ImportError, AttributeError, FatalError, GLError: backend-dependent
+                raise RenderUnavailable(f"cannot create an offscreen GL context (MUJOCO_GL="
+                                        f"{os.environ.get('MUJOCO_GL', 'unset: EGL')}): {err!r}") from err
             self._key = key
         return self._r
 

@@ -1,0 +1,1 @@
+"""Benchmarks (`mixline bench ...`)."""

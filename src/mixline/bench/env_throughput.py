@@ -1,0 +1,353 @@
+"""Env throughput against the raw MuJoCo bound on the same worlds, and its thread scaling.
+
+For each thread count T (1, the powers of two below `threads`, and `threads`) two things are timed:
+
+* env: `BatchedEnv.step` with random actions in [-1, 1] (a bank generated up front and cycled), on
+  an env made with `num_threads=T`; reported as env steps/s (batch steps x num_envs per second).
+* raw: plain `mujoco.mj_step(m, d, substeps)` on N `MjData` copies of that env's current worlds
+  (`get_physics_state` + `mj_setState`, the env's controls held), split into the same chunks over a
+  `ThreadPoolExecutor` of T threads as the backend does, and nothing else. Reported as physics
+  steps/s (`mj_step` substeps) and, divided by substeps, as raw env-equivalent steps/s.
+
+The measurements are interleaved (the order alternates per repeat) and the medians over repeats are
+reported, because a shared machine is noisy. ratio = env / raw at each T; speedup = value at T /
+value at 1 thread.
+"""
+from __future__ import annotations
+
+import gc
+import os
+import platform
+import statistics
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import torch
+
+from mixline.config import ConfigError
+
+FULL_PHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+# Bars from the issue: at 64 envs and 2 threads, env >= 0.8 x raw, and 2-thread env >= 1.7 x 1-thread.
+RATIO_BAR = 0.8
+SPEEDUP_BAR = 1.7
+BAR_NUM_ENVS = 64
+BAR_THREADS = 2
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    task: str = "coffee/grasp_lift"
+    num_envs: int = 64
+    threads: int = 2
+    seconds: float = 5.0
+    repeats: int = 3
+    warmup_steps: int = 5  # batch steps before each timed measurement
+    seed: int = 0
+
+    def validate(self) -> None:
+        from mixline.envs.registry import REGISTRY, make_env
+
+        _require_int(self.num_envs, "num-envs", 1)
+        _require_int(self.threads, "threads", 1)
+        _require_int(self.repeats, "repeats", 1)
+        _require_int(self.warmup_steps, "warmup", 0)
+        if not (isinstance(self.seconds, (int, float)) and self.seconds > 0 and np.isfinite(self.seconds)):
+            raise ConfigError(f"--seconds must be a positive number, got {self.seconds!r}")
+        if self.threads > self.num_envs:
+            raise ConfigError(f"--threads ({self.threads}) must not exceed --num-envs ({self.num_envs}): "
+                              "the backend never uses more threads than worlds")
+        if self.task not in REGISTRY:
+            make_env(self.task, 1)  # raises ConfigError with the closest known name
+
+
+def _require_int(value, flag: str, low: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise ConfigError(f"--{flag} must be an integer >= {low}, got {value!r}")
+
+
+def thread_counts(threads: int) -> list[int]:
+    """1, the powers of two below `threads`, and `threads`."""
+    counts = {1, threads}
+    p = 2
+    while p < threads:
+        counts.add(p)
+        p *= 2
+    return sorted(counts)
+
+
+class RawStepper:
+    """N `MjData` stepped by plain `mj_step(m, d, substeps)`, chunked over T threads like `CpuBackend`."""
+
+    def __init__(self, model: mujoco.MjModel, num_envs: int, substeps: int, num_threads: int):
+        self.model = model
+        self.substeps = substeps
+        self.datas = [mujoco.MjData(model) for _ in range(num_envs)]
+        self.num_threads = min(num_threads, num_envs)
+        self._chunks = [[self.datas[i] for i in c]
+                        for c in np.array_split(np.arange(num_envs), self.num_threads) if len(c)]
+        self._pool = ThreadPoolExecutor(self.num_threads) if self.num_threads > 1 else None
+
+    def load(self, states: np.ndarray, ctrl: np.ndarray) -> None:
+        """Copy full physics states (mjSTATE_FULLPHYSICS rows) and controls into the worlds."""
+        m = self.model
+        for d, s, c in zip(self.datas, states, ctrl):
+            mujoco.mj_resetData(m, d)
+            mujoco.mj_setState(m, d, s, FULL_PHYSICS)
+            d.ctrl[:] = c
+            mujoco.mj_forward(m, d)
+
+    def _step_chunk(self, datas) -> None:
+        m, n = self.model, self.substeps
+        for d in datas:
+            mujoco.mj_step(m, d, n)
+
+    def step(self) -> None:
+        if self._pool is None:
+            self._step_chunk(self._chunks[0])
+        else:
+            for f in [self._pool.submit(self._step_chunk, c) for c in self._chunks]:
+                f.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
+def _system_busy_s() -> float | None:
+    """CPU-seconds all CPUs spent busy since boot (Linux /proc/stat), or None."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
+    return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def _timed(step, seconds: float, warmup_steps: int) -> tuple[int, float, float | None]:
+    """Calls `step(k)` for warm-up, then for about `seconds`.
+
+    Returns (timed calls, elapsed s, other processes' CPU use meanwhile in cores, or None).
+    """
+    for k in range(warmup_steps):
+        step(k)
+    gc.collect()
+    clock = time.perf_counter
+    busy0, own0 = _system_busy_s(), time.process_time()
+    t0 = clock()
+    n = 0
+    while True:
+        step(n)
+        n += 1
+        elapsed = clock() - t0
+        if elapsed >= seconds:
+            break
+    busy1, own1 = _system_busy_s(), time.process_time()
+    foreign = None
+    if busy0 is not None and busy1 is not None:
+        foreign = max(0.0, ((busy1 - busy0) - (own1 - own0)) / elapsed)
+    return n, elapsed, foreign
+
+
+def _other_note(other: float | None) -> str:
+    return "" if other is None else f", other processes used {other:.2f} cpus"
+
+
+def _warning_count(datas) -> int:
+    return int(sum(int(d.warning.number.sum()) for d in datas))
+
+
+def machine_info() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpu_model": cpu,
+        "nproc": affinity,
+        "cpu_count": os.cpu_count(),
+        "mujoco": mujoco.__version__,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+    }
+
+
+def _loadavg():
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def run_benchmark(cfg: BenchConfig, log=None) -> dict:
+    """Runs the interleaved measurements; returns the result dict (see `mixline bench env --json`)."""
+    from mixline.envs.registry import make_env
+
+    cfg.validate()
+    counts = thread_counts(cfg.threads)
+    n = cfg.num_envs
+    load_before = _loadavg()
+    envs, raws = {}, {}
+    try:
+        for t in counts:
+            env = make_env(cfg.task, n, seed=cfg.seed, num_threads=t)
+            env.reset()
+            envs[t] = env
+        first = envs[counts[0]]
+        substeps = first.backend.substeps
+        timestep = float(first.mj_model.opt.timestep)
+        gen = torch.Generator().manual_seed(cfg.seed)
+        bank = [torch.rand((n, first.action_dim), generator=gen) * 2 - 1 for _ in range(64)]
+        for t in counts:
+            raws[t] = RawStepper(envs[t].mj_model, n, envs[t].backend.substeps, t)
+
+        env_samples = {t: [] for t in counts}
+        raw_samples = {t: [] for t in counts}  # raw env-equivalent steps/s
+        warnings = {"env": 0, "raw": 0}
+        foreign = {"env": {t: [] for t in counts}, "raw": {t: [] for t in counts}}
+
+        def measure_env(t: int) -> None:
+            env = envs[t]
+            steps, elapsed, other = _timed(lambda k: env.step(bank[k % len(bank)]), cfg.seconds, cfg.warmup_steps)
+            env_samples[t].append(steps * n / elapsed)
+            foreign["env"][t].append(other)
+            warnings["env"] += _warning_count(env.backend.datas)
+            if log:
+                log(f"  env  T={t}: {env_samples[t][-1]:10.0f} env steps/s ({steps} batch steps in {elapsed:.2f} s)"
+                    f"{_other_note(other)}")
+
+        def measure_raw(t: int) -> None:
+            env, raw = envs[t], raws[t]
+            # The env's current worlds and held controls, so both see the same contacts and poses.
+            raw.load(env.get_physics_state(np.arange(n)), env.backend.ctrl.numpy())
+            steps, elapsed, other = _timed(lambda k: raw.step(), cfg.seconds, cfg.warmup_steps)
+            raw_samples[t].append(steps * n / elapsed)
+            foreign["raw"][t].append(other)
+            warnings["raw"] += _warning_count(raw.datas)
+            if log:
+                log(f"  raw  T={t}: {raw_samples[t][-1]:10.0f} env-equiv steps/s "
+                    f"({raw_samples[t][-1] * substeps:.0f} mj_step/s){_other_note(other)}")
+
+        for r in range(cfg.repeats):
+            order = counts if r % 2 == 0 else counts[::-1]
+            pair = (measure_env, measure_raw) if r % 2 == 0 else (measure_raw, measure_env)
+            if log:
+                log(f"repeat {r + 1}/{cfg.repeats}")
+            for t in order:
+                for fn in pair:
+                    fn(t)
+    finally:
+        for raw in raws.values():
+            raw.close()
+        for env in envs.values():
+            env.close()
+
+    env_med = {t: statistics.median(v) for t, v in env_samples.items()}
+    raw_med = {t: statistics.median(v) for t, v in raw_samples.items()}
+    key = str
+    result = {
+        "task": cfg.task,
+        "num_envs": n,
+        "threads": cfg.threads,
+        "thread_counts": counts,
+        "substeps": substeps,
+        "timestep": timestep,
+        "machine": {**machine_info(), "loadavg_before": load_before, "loadavg_after": _loadavg()},
+        "env_steps_per_s": {key(t): env_med[t] for t in counts},
+        "raw_steps_per_s": {key(t): raw_med[t] for t in counts},
+        "raw_mj_steps_per_s": {key(t): raw_med[t] * substeps for t in counts},
+        "ratio_env_over_raw": {key(t): env_med[t] / raw_med[t] for t in counts},
+        "speedup_env": {key(t): env_med[t] / env_med[1] for t in counts},
+        "speedup_raw": {key(t): raw_med[t] / raw_med[1] for t in counts},
+        "repeats": cfg.repeats,
+        "seconds": cfg.seconds,
+        "warmup_steps": cfg.warmup_steps,
+        "env_steps_per_s_best": {key(t): max(env_samples[t]) for t in counts},
+        "raw_steps_per_s_best": {key(t): max(raw_samples[t]) for t in counts},
+        # MuJoCo warnings (e.g. unstable QACC, after which mj_step resets that world) counted in the
+        # worlds at the end of each measurement; nonzero means some worlds blew up while timed.
+        "sim_warnings": warnings,
+        "samples": {"env_steps_per_s": {key(t): v for t, v in env_samples.items()},
+                    "raw_steps_per_s": {key(t): v for t, v in raw_samples.items()},
+                    # CPU cores used by other processes during each sample (noise indicator)
+                    "other_cpus": {kind: {key(t): v for t, v in d.items()} for kind, d in foreign.items()}},
+        "other_cpus_max": _max_or_none(x for d in foreign.values() for v in d.values() for x in v),
+    }
+    result["bars"] = evaluate_bars(result)
+    return result
+
+
+def _max_or_none(values):
+    values = [v for v in values if v is not None]
+    return max(values) if values else None
+
+
+def evaluate_bars(result: dict) -> dict:
+    """The issue's two bars, evaluated on this run (they are defined at 64 envs and 2 threads)."""
+    t = str(BAR_THREADS)
+    at_issue_config = result["num_envs"] == BAR_NUM_ENVS and t in result["env_steps_per_s"]
+    bars = {"at_issue_config": at_issue_config}
+    if t in result["env_steps_per_s"]:
+        ratio = result["ratio_env_over_raw"][t]
+        speedup = result["speedup_env"][t]
+        bars["ratio_env_over_raw"] = {"threads": BAR_THREADS, "value": ratio, "bar": RATIO_BAR,
+                                      "pass": ratio >= RATIO_BAR}
+        bars["speedup_env"] = {"threads": BAR_THREADS, "value": speedup, "bar": SPEEDUP_BAR,
+                               "pass": speedup >= SPEEDUP_BAR}
+    return bars
+
+
+def format_table(result: dict) -> str:
+    m = result["machine"]
+    lines = [
+        f"mixline bench env: {result['task']}, {result['num_envs']} envs, substeps {result['substeps']} "
+        f"(timestep {result['timestep']:.6g} s), {result['repeats']} repeats x {result['seconds']:g} s, medians",
+        f"machine: {m['cpu_model']}, {m['nproc']} cpus, {m['platform']}, mujoco {m['mujoco']}, "
+        f"torch {m['torch']}, loadavg {m['loadavg_before']} -> {m['loadavg_after']}",
+        "",
+        f"{'threads':>7}  {'env steps/s':>12}  {'raw mj_step/s':>14}  {'raw env-eq/s':>13}  "
+        f"{'env/raw':>7}  {'speedup env':>11}  {'speedup raw':>11}",
+    ]
+    for t in result["thread_counts"]:
+        k = str(t)
+        lines.append(f"{t:>7}  {result['env_steps_per_s'][k]:>12.0f}  {result['raw_mj_steps_per_s'][k]:>14.0f}  "
+                     f"{result['raw_steps_per_s'][k]:>13.0f}  {result['ratio_env_over_raw'][k]:>7.3f}  "
+                     f"{result['speedup_env'][k]:>10.2f}x  {result['speedup_raw'][k]:>10.2f}x")
+    best = ", ".join(f"T={t}: env {result['env_steps_per_s_best'][str(t)]:.0f} / raw "
+                     f"{result['raw_steps_per_s_best'][str(t)]:.0f}" for t in result["thread_counts"])
+    lines.append(f"best of repeats (env-equiv steps/s): {best}")
+    other = result["other_cpus_max"]
+    if other is not None:
+        quiet = "quiet" if other < 0.1 else "NOT quiet: figures are noisy"
+        lines.append(f"other processes used up to {other:.2f} of {m['nproc']} cpus during the samples ({quiet})")
+    w = result["sim_warnings"]
+    if w["env"] or w["raw"]:
+        lines.append(f"note: MuJoCo warnings in the timed worlds (env {w['env']}, raw {w['raw']}); "
+                     "unstable worlds are reset by mj_step, which changes their cost")
+    bars = result["bars"]
+    lines.append("")
+    if "ratio_env_over_raw" in bars:
+        note = "" if bars["at_issue_config"] else f" (bars are defined at {BAR_NUM_ENVS} envs; informational)"
+        for name, label in (("ratio_env_over_raw", "env/raw"), ("speedup_env", "env speedup 1->2 threads")):
+            b = bars[name]
+            lines.append(f"bar {label} >= {b['bar']}: {b['value']:.3f} -> {'PASS' if b['pass'] else 'FAIL'}{note}")
+    else:
+        lines.append(f"bars: not evaluated (they need {BAR_THREADS} threads; ran with {result['threads']})")
+    return "\n".join(lines)
+
+
+__all__ = ["BenchConfig", "RawStepper", "evaluate_bars", "format_table", "machine_info", "run_benchmark",
+           "thread_counts"]

@@ -1,0 +1,83 @@
+"""`mixline play`: roll out a policy in one env and write a video (mp4 or GIF)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mixline.config import ConfigError
+
+FRAME_SKIP = 2  # render every 2nd control step: 60 Hz control -> 30 fps video
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "play", help="roll out a policy and record a video",
+        description="Runs one env with a policy and writes an mp4 (or a GIF when --out ends in .gif).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--task", default="coffee/grasp_lift", help="registered task name")
+    p.add_argument("--random", action="store_true", help="uniform random actions in [-1, 1] (required for now)")
+    p.add_argument("--steps", type=int, default=180, help="control steps to run")
+    p.add_argument("--out", required=True, help="video file (.mp4 or .gif)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--camera", default="front", help="camera name in the scene")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--screenshot", default=None, help="also save the first frame (state after reset) as PNG")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    if not args.random:
+        raise ConfigError("only --random is supported for now (checkpoint-driven play is not available yet)")
+    out = Path(args.out)
+    if out.suffix.lower() not in (".mp4", ".gif"):
+        raise ConfigError(f"--out must end in .mp4 or .gif, got '{out.name}'")
+    if args.steps <= 0:
+        raise ConfigError(f"--steps must be positive, got {args.steps}")
+
+    import imageio.v2 as imageio
+    import torch
+    from tqdm import tqdm
+
+    from mixline.envs.registry import make_env
+    from mixline.sim.render import Renderer, RenderUnavailable
+
+    env = make_env(args.task, num_envs=1, seed=args.seed)
+    b = env.backend
+    fps = 1.0 / (b.model.opt.timestep * b.substeps * FRAME_SKIP)
+    gen = torch.Generator().manual_seed(args.seed)
+    renderer = Renderer()
+
+    def frame():
+        try:
+            return renderer.render(env, 0, args.camera, args.width, args.height)
+        except (RenderUnavailable, ValueError) as err:  # no GL, bad camera or size: user errors
+            raise ConfigError(str(err)) from err
+
+    try:
+        env.reset()
+        first = frame()  # fail before creating any file
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.suffix.lower() == ".gif":
+            writer = imageio.get_writer(out, duration=1000.0 / fps, loop=0)  # pillow: duration in ms
+        else:  # macro_block_size=2: libx264/yuv420p only needs even sizes
+            writer = imageio.get_writer(out, fps=fps, codec="libx264", quality=8, macro_block_size=2)
+        try:
+            for t in tqdm(range(args.steps), desc=f"play {args.task}", unit="step"):
+                if t % FRAME_SKIP == 0:
+                    writer.append_data(first if t == 0 else frame())
+                env.step(torch.rand((1, env.action_dim), generator=gen) * 2 - 1)
+        except BaseException:
+            writer.close()
+            out.unlink(missing_ok=True)  # no truncated videos
+            raise
+        writer.close()
+    finally:
+        renderer.close()
+        env.close()
+    if args.screenshot:
+        shot = Path(args.screenshot)
+        shot.parent.mkdir(parents=True, exist_ok=True)
+        imageio.imwrite(shot, first)
+    print(out)
+    return 0
