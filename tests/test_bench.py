@@ -44,6 +44,8 @@ def test_bench_env_tiny_json(tmp_path, capsys):
         assert res["raw_mj_steps_per_s"][t] == pytest.approx(raw * res["substeps"], rel=1e-12)
         assert res["speedup_env"][t] == pytest.approx(env / res["env_steps_per_s"]["1"], rel=1e-12)
         assert res["speedup_raw"][t] == pytest.approx(raw / res["raw_steps_per_s"]["1"], rel=1e-12)
+        assert res["speedup_env_over_raw"][t] == pytest.approx(
+            res["ratio_env_over_raw"][t] / res["ratio_env_over_raw"]["1"], rel=1e-9)
     assert res["speedup_env"]["1"] == res["speedup_raw"]["1"] == 1.0
     assert {"ratio_env_over_raw", "speedup_env", "at_issue_config"} <= set(res["bars"])
     assert res["bars"]["at_issue_config"] is False  # the bars are defined at 64 envs
@@ -63,6 +65,7 @@ def test_bench_env_table_single_thread(capsys):
     (["--num-envs", "2", "--threads", "4"], "--threads"),
     (["--seconds", "0"], "--seconds"),
     (["--repeats", "0"], "--repeats"),
+    (["--slice", "-1"], "--slice"),
     (["--task", "coffee/grasp_lfit"], "unknown task"),
 ])
 def test_bench_env_bad_arguments(args, needle, capsys, tmp_path):

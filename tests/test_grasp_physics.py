@@ -1,33 +1,13 @@
 """Contact physics: each gripper can grasp its object, lift it 15 cm and hold it without slipping."""
-import math
-
 import mujoco
 import numpy as np
 import pytest
-import torch
 
-from mixline.control.ik import solve_ik
+from mixline.control.grasp import grasp_waypoints
 from mixline.sim import scene
-from mixline.sim.franka import Q_MAX, Q_MIN
 from mixline.sim.index import SceneIndex
 
 CTRL_DT = 1 / 60
-
-
-def _grasp_frame(obj: str) -> np.ndarray:
-    if obj == "spoon":  # straight down, fingers closing across the handle
-        return np.diag([1.0, -1.0, -1.0])
-    a = math.radians(60)  # cup: pitched 60 deg down, fingers closing horizontally
-    z = np.array([math.cos(a), 0, -math.sin(a)])
-    y = np.array([0, -1.0, 0])
-    return np.column_stack([np.cross(y, z), y, z])
-
-
-def _ik(arm_home, base, pos, rot):
-    q, err = solve_ik(torch.tensor([arm_home[:7]]), torch.tensor(np.array([pos - base])), torch.tensor(np.array([rot])),
-                      torch.tensor(Q_MIN), torch.tensor(Q_MAX))
-    assert err.item() < 1e-6
-    return q[0].numpy()
 
 
 @pytest.mark.parametrize("obj", ["spoon", "cup"])
@@ -36,8 +16,6 @@ def test_grasp_lift_and_hold(obj):
     d = mujoco.MjData(m)
     idx = SceneIndex.from_model(m)
     arm = 0 if obj == "spoon" else 1
-    home = np.array(scene.SPOON_ARM_HOME if arm == 0 else scene.CUP_ARM_HOME)
-    base = np.array(scene.SPOON_BASE if arm == 0 else scene.CUP_BASE)
     qadr = idx.arm_qpos[arm].numpy()
     act = np.arange(9) + 9 * arm
     both = np.array(scene.SPOON_ARM_HOME + scene.CUP_ARM_HOME)
@@ -45,11 +23,7 @@ def test_grasp_lift_and_hold(obj):
     d.ctrl[:] = both
     mujoco.mj_forward(m, d)
     grasp = d.site(f"{obj}_grasp").xpos.copy()
-    rot = _grasp_frame(obj)
-    approach = rot[:, 2]
-    pre = _ik(home, base, grasp - 0.08 * approach, rot)
-    at = _ik(pre, base, grasp, rot)
-    up = _ik(at, base, grasp + np.array([0, 0, 0.15]), rot)
+    pre, at, up = grasp_waypoints(obj, grasp)
     d.qpos[qadr[:7]] = pre
     d.ctrl[act[:7]] = pre
     mujoco.mj_forward(m, d)

@@ -9,9 +9,12 @@ For each thread count T (1, the powers of two below `threads`, and `threads`) tw
   `ThreadPoolExecutor` of T threads as the backend does, and nothing else. Reported as physics
   steps/s (`mj_step` substeps) and, divided by substeps, as raw env-equivalent steps/s.
 
-The measurements are interleaved (the order alternates per repeat) and the medians over repeats are
-reported, because a shared machine is noisy. ratio = env / raw at each T; speedup = value at T /
-value at 1 thread.
+The measurements are interleaved, because a shared machine is noisy: in each repeat every
+(env|raw, T) configuration gets `seconds` of timed stepping, taken round-robin in slices of
+`slice_seconds` (the order alternates per round and per repeat), and the medians over repeats are
+reported. Each sample also records how many CPUs other processes used meanwhile (from /proc/stat),
+so a noisy figure can be recognised. ratio = env / raw at each T; speedup = value at T / value at
+1 thread.
 """
 from __future__ import annotations
 
@@ -46,6 +49,7 @@ class BenchConfig:
     seconds: float = 5.0
     repeats: int = 3
     warmup_steps: int = 5  # batch steps before each timed measurement
+    slice_seconds: float = 0.25  # measurements are taken round-robin in slices of this length
     seed: int = 0
 
     def validate(self) -> None:
@@ -55,8 +59,10 @@ class BenchConfig:
         _require_int(self.threads, "threads", 1)
         _require_int(self.repeats, "repeats", 1)
         _require_int(self.warmup_steps, "warmup", 0)
-        if not (isinstance(self.seconds, (int, float)) and self.seconds > 0 and np.isfinite(self.seconds)):
-            raise ConfigError(f"--seconds must be a positive number, got {self.seconds!r}")
+        for flag, value in (("seconds", self.seconds), ("slice", self.slice_seconds)):
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0
+                    and np.isfinite(value)):
+                raise ConfigError(f"--{flag} must be a positive number, got {value!r}")
         if self.threads > self.num_envs:
             raise ConfigError(f"--threads ({self.threads}) must not exceed --num-envs ({self.num_envs}): "
                               "the backend never uses more threads than worlds")
@@ -155,11 +161,11 @@ def _timed(step, seconds: float, warmup_steps: int) -> tuple[int, float, float |
 
 
 def _other_note(other: float | None) -> str:
-    return "" if other is None else f", other processes used {other:.2f} cpus"
+    return "" if other is None else f", other processes used {other:.2f} cpus meanwhile"
 
 
-def _warning_count(datas) -> int:
-    return int(sum(int(d.warning.number.sum()) for d in datas))
+def _warning_counts(datas) -> np.ndarray:
+    return np.array([int(d.warning.number.sum()) for d in datas], dtype=np.int64)
 
 
 def machine_info() -> dict:
@@ -218,37 +224,64 @@ def run_benchmark(cfg: BenchConfig, log=None) -> dict:
         raw_samples = {t: [] for t in counts}  # raw env-equivalent steps/s
         warnings = {"env": 0, "raw": 0}
         foreign = {"env": {t: [] for t in counts}, "raw": {t: [] for t in counts}}
+        ids = np.arange(n)
 
-        def measure_env(t: int) -> None:
+        def env_slice(t: int, seconds: float, warmup: int):
             env = envs[t]
-            steps, elapsed, other = _timed(lambda k: env.step(bank[k % len(bank)]), cfg.seconds, cfg.warmup_steps)
-            env_samples[t].append(steps * n / elapsed)
-            foreign["env"][t].append(other)
-            warnings["env"] += _warning_count(env.backend.datas)
-            if log:
-                log(f"  env  T={t}: {env_samples[t][-1]:10.0f} env steps/s ({steps} batch steps in {elapsed:.2f} s)"
-                    f"{_other_note(other)}")
+            before = _warning_counts(env.backend.datas)
+            out = _timed(lambda k: env.step(bank[k % len(bank)]), seconds, warmup)
+            after = _warning_counts(env.backend.datas)
+            # counters restart when a world is reset, so a drop means "reset, then `after` new ones"
+            warnings["env"] += int(np.where(after >= before, after - before, after).sum())
+            return out
 
-        def measure_raw(t: int) -> None:
+        def raw_slice(t: int, seconds: float, warmup: int):
             env, raw = envs[t], raws[t]
-            # The env's current worlds and held controls, so both see the same contacts and poses.
-            raw.load(env.get_physics_state(np.arange(n)), env.backend.ctrl.numpy())
-            steps, elapsed, other = _timed(lambda k: raw.step(), cfg.seconds, cfg.warmup_steps)
-            raw_samples[t].append(steps * n / elapsed)
-            foreign["raw"][t].append(other)
-            warnings["raw"] += _warning_count(raw.datas)
-            if log:
-                log(f"  raw  T={t}: {raw_samples[t][-1]:10.0f} env-equiv steps/s "
-                    f"({raw_samples[t][-1] * substeps:.0f} mj_step/s){_other_note(other)}")
+            # The env's current worlds and held controls, so both step the same contacts and poses.
+            raw.load(env.get_physics_state(ids), env.backend.ctrl.numpy())
+            out = _timed(lambda k: raw.step(), seconds, warmup)
+            warnings["raw"] += int(_warning_counts(raw.datas).sum())  # load() reset the counters
+            return out
 
+        slice_s = min(cfg.slice_seconds, cfg.seconds)
         for r in range(cfg.repeats):
+            # Alternate the order per repeat, and cut each measurement into slices taken round-robin,
+            # so load from other processes hits every configuration about equally.
             order = counts if r % 2 == 0 else counts[::-1]
-            pair = (measure_env, measure_raw) if r % 2 == 0 else (measure_raw, measure_env)
+            kinds = ("env", "raw") if r % 2 == 0 else ("raw", "env")
+            configs = [(kind, t) for t in order for kind in kinds]
+            acc = {c: [0, 0.0, 0.0] for c in configs}  # steps, elapsed, other processes' cpu-seconds
+            seen_other = True
+            rnd = 0
+            while any(acc[c][1] < cfg.seconds for c in configs):
+                for kind, t in (configs if rnd % 2 == 0 else configs[::-1]):
+                    a = acc[(kind, t)]
+                    if a[1] >= cfg.seconds:
+                        continue
+                    warm = cfg.warmup_steps if rnd == 0 else min(1, cfg.warmup_steps)
+                    fn = env_slice if kind == "env" else raw_slice
+                    steps, elapsed, other = fn(t, min(slice_s, cfg.seconds - a[1]), warm)
+                    a[0] += steps
+                    a[1] += elapsed
+                    if other is None:
+                        seen_other = False
+                    else:
+                        a[2] += other * elapsed
+                rnd += 1
             if log:
                 log(f"repeat {r + 1}/{cfg.repeats}")
             for t in order:
-                for fn in pair:
-                    fn(t)
+                for kind in kinds:
+                    steps, elapsed, other_s = acc[(kind, t)]
+                    rate = steps * n / elapsed
+                    other = other_s / elapsed if seen_other else None
+                    (env_samples if kind == "env" else raw_samples)[t].append(rate)
+                    foreign[kind][t].append(other)
+                    if log:
+                        what = "env steps/s" if kind == "env" else \
+                            f"raw env-equiv steps/s ({rate * substeps:.0f} mj_step/s)"
+                        log(f"  {kind}  T={t}: {rate:10.0f} {what}, {steps} batch steps in {elapsed:.2f} s"
+                            f"{_other_note(other)}")
     finally:
         for raw in raws.values():
             raw.close()
@@ -272,13 +305,16 @@ def run_benchmark(cfg: BenchConfig, log=None) -> dict:
         "ratio_env_over_raw": {key(t): env_med[t] / raw_med[t] for t in counts},
         "speedup_env": {key(t): env_med[t] / env_med[1] for t in counts},
         "speedup_raw": {key(t): raw_med[t] / raw_med[1] for t in counts},
+        # the share of the raw bound's thread scaling the env keeps (= ratio at T / ratio at 1)
+        "speedup_env_over_raw": {key(t): (env_med[t] / env_med[1]) / (raw_med[t] / raw_med[1]) for t in counts},
         "repeats": cfg.repeats,
         "seconds": cfg.seconds,
         "warmup_steps": cfg.warmup_steps,
+        "slice_seconds": cfg.slice_seconds,
         "env_steps_per_s_best": {key(t): max(env_samples[t]) for t in counts},
         "raw_steps_per_s_best": {key(t): max(raw_samples[t]) for t in counts},
-        # MuJoCo warnings (e.g. unstable QACC, after which mj_step resets that world) counted in the
-        # worlds at the end of each measurement; nonzero means some worlds blew up while timed.
+        # MuJoCo warnings raised while timing (e.g. unstable QACC, after which mj_step resets that
+        # world); nonzero means some worlds blew up during the measurement.
         "sim_warnings": warnings,
         "samples": {"env_steps_per_s": {key(t): v for t, v in env_samples.items()},
                     "raw_steps_per_s": {key(t): v for t, v in raw_samples.items()},
@@ -314,18 +350,20 @@ def format_table(result: dict) -> str:
     m = result["machine"]
     lines = [
         f"mixline bench env: {result['task']}, {result['num_envs']} envs, substeps {result['substeps']} "
-        f"(timestep {result['timestep']:.6g} s), {result['repeats']} repeats x {result['seconds']:g} s, medians",
+        f"(timestep {result['timestep']:.6g} s), {result['repeats']} repeats x {result['seconds']:g} s "
+        f"(in {result['slice_seconds']:g} s slices), medians",
         f"machine: {m['cpu_model']}, {m['nproc']} cpus, {m['platform']}, mujoco {m['mujoco']}, "
         f"torch {m['torch']}, loadavg {m['loadavg_before']} -> {m['loadavg_after']}",
         "",
         f"{'threads':>7}  {'env steps/s':>12}  {'raw mj_step/s':>14}  {'raw env-eq/s':>13}  "
-        f"{'env/raw':>7}  {'speedup env':>11}  {'speedup raw':>11}",
+        f"{'env/raw':>7}  {'speedup env':>11}  {'speedup raw':>11}  {'env/raw speedup':>15}",
     ]
     for t in result["thread_counts"]:
         k = str(t)
         lines.append(f"{t:>7}  {result['env_steps_per_s'][k]:>12.0f}  {result['raw_mj_steps_per_s'][k]:>14.0f}  "
                      f"{result['raw_steps_per_s'][k]:>13.0f}  {result['ratio_env_over_raw'][k]:>7.3f}  "
-                     f"{result['speedup_env'][k]:>10.2f}x  {result['speedup_raw'][k]:>10.2f}x")
+                     f"{result['speedup_env'][k]:>10.2f}x  {result['speedup_raw'][k]:>10.2f}x  "
+                     f"{result['speedup_env_over_raw'][k]:>15.3f}")
     best = ", ".join(f"T={t}: env {result['env_steps_per_s_best'][str(t)]:.0f} / raw "
                      f"{result['raw_steps_per_s_best'][str(t)]:.0f}" for t in result["thread_counts"])
     lines.append(f"best of repeats (env-equiv steps/s): {best}")

@@ -24,6 +24,8 @@ def add_parser(subparsers) -> None:
                    help="largest physics thread count (1, powers of two below it and it are measured)")
     e.add_argument("--seconds", type=float, default=5.0, help="timed seconds per measurement")
     e.add_argument("--repeats", type=int, default=3, help="interleaved repeats (medians are reported)")
+    e.add_argument("--slice", type=float, default=0.25,
+                   help="seconds per round-robin slice; the configurations are interleaved at this grain")
     e.add_argument("--warmup", type=int, default=5, help="untimed batch steps before each measurement")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
@@ -38,7 +40,8 @@ def run(args) -> int:
     from mixline.bench.env_throughput import BenchConfig, format_table, run_benchmark
 
     cfg = BenchConfig(task=args.task, num_envs=args.num_envs, threads=args.threads, seconds=args.seconds,
-                      repeats=args.repeats, warmup_steps=args.warmup, seed=args.seed)
+                      repeats=args.repeats, warmup_steps=args.warmup, slice_seconds=args.slice,
+                      seed=args.seed)
     cfg.validate()
     out = Path(args.out) if args.out else None
     if out is not None and out.is_dir():

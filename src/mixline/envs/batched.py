@@ -80,6 +80,7 @@ class BatchedEnv:
 
     def set_physics_state(self, env_ids, states: np.ndarray) -> None:
         self.backend.set_state(env_ids, states)
+        self.task.after_reset(torch.as_tensor(np.asarray(env_ids), device=self.device).reshape(-1))
         self._obs = self.task.observe()
 
     def render(self, env_id: int = 0, camera: str = "front", width: int = 640, height: int = 480):

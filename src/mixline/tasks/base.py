@@ -29,6 +29,9 @@ class Task:
     def reset(self, env_ids: torch.Tensor, generator: torch.Generator) -> None:
         raise NotImplementedError
 
+    def after_reset(self, env_ids: torch.Tensor) -> None:
+        """Called after the physics state of `env_ids` was replaced from outside (state banks)."""
+
     def apply_actions(self, actions: torch.Tensor) -> None:
         raise NotImplementedError
 

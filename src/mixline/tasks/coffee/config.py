@@ -22,6 +22,15 @@ class CoffeeConfig:
     joint_noise: float = 0.05  # uniform reset noise on the default arm pose, rad
     obs_clip: float = 5.0
     num_threads: int = 0  # physics threads; 0 = all cores available to the process
+    # Stage-1 success: both objects held by both fingers of their gripper and lifted this high
+    # above their rest height, for this many consecutive control steps.
+    lift_height: float = 0.10
+    success_hold_steps: int = 10
+    terminate_on_success: bool = False
+    # Failures (terminations, not time-outs).
+    fall_margin: float = 0.05  # an object this far below its rest height has been dropped
+    cup_fail_tilt_deg: float = 60.0  # cup tipped over
+    max_object_height: float = 1.0  # an object this high above the table has been ejected
 
     def validate(self) -> None:
         require(self.episode_length > 0, f"config key 'episode_length' must be > 0, got {self.episode_length}")
@@ -31,6 +40,12 @@ class CoffeeConfig:
         require(self.joint_noise >= 0, f"config key 'joint_noise' must be >= 0, got {self.joint_noise}")
         require(self.obs_clip > 0, f"config key 'obs_clip' must be > 0, got {self.obs_clip}")
         require(self.num_threads >= 0, f"config key 'num_threads' must be >= 0, got {self.num_threads}")
+        require(self.lift_height > 0, f"config key 'lift_height' must be > 0, got {self.lift_height}")
+        require(self.success_hold_steps >= 1,
+                f"config key 'success_hold_steps' must be >= 1, got {self.success_hold_steps}")
+        require(self.fall_margin > 0, f"config key 'fall_margin' must be > 0, got {self.fall_margin}")
+        require(0 < self.cup_fail_tilt_deg <= 180,
+                f"config key 'cup_fail_tilt_deg' must be in (0, 180], got {self.cup_fail_tilt_deg}")
 
 
 # Episode lengths per stage (control steps); the full task gets the three stages' budgets.

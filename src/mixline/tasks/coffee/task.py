@@ -1,9 +1,12 @@
-"""The bimanual coffee task on a batched backend: resets, action mapping, observation.
+"""The bimanual coffee task on a batched backend: resets, action mapping, observation,
+success predicates and failure terminations.
 
-Stage rewards, terminations and success predicates are composed from `terms` per stage; a stage
-with no terms yields zero reward and ends only on its time limit.
+Implemented so far: the stage-1 (grasp_lift) success predicate and the failure terminations shared
+by all stages. Stage rewards and the stage 2/3 predicates are not in yet: reward is 0.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import torch
@@ -44,6 +47,10 @@ class CoffeeTask(Task):
         self.targets = self.home_q.repeat(backend.num_envs, 1)
         self.revolute = torch.tensor(([1.0] * 7 + [0.0] * 2) * 2, dtype=torch.float64, device=dev)
         self.site = {name: k for name, k in i.sites.items()}
+        n = backend.num_envs
+        self.success_streak = torch.zeros(n, dtype=torch.long, device=dev)
+        self.warnings_seen = backend.warnings.clone()
+        self.rest_z = torch.tensor([scene.SPOON_POS[2], scene.CUP_POS[2]], dtype=torch.float64, device=dev)
 
     # -- resets -----------------------------------------------------------------------------
     def reset(self, env_ids: torch.Tensor, generator: torch.Generator) -> None:
@@ -58,6 +65,12 @@ class CoffeeTask(Task):
         qvel = torch.zeros((n, self.backend.model.nv), dtype=torch.float64, device=self.device)
         self.targets[env_ids] = arm_q
         self.backend.reset_to(env_ids, qpos.cpu().numpy(), qvel.cpu().numpy(), arm_q.cpu().numpy())
+        self.after_reset(env_ids)
+
+    def after_reset(self, env_ids: torch.Tensor) -> None:
+        """Clear per-episode bookkeeping of envs whose physics state was just replaced."""
+        self.success_streak[env_ids] = 0
+        self.warnings_seen[env_ids] = self.backend.warnings[env_ids]
 
     # -- control ----------------------------------------------------------------------------
     def apply_actions(self, actions: torch.Tensor) -> None:
@@ -78,8 +91,48 @@ class CoffeeTask(Task):
         return coffee_observation(q, qd, self.q_low, self.q_high, spoon_rel, cup_rel,
                                   b.qpos[:, i.spoon_qpos], b.qpos[:, i.cup_qpos], self.cfg.obs_clip)
 
+    # -- success and failure ----------------------------------------------------------------
+    def contact_found(self, name: str) -> torch.Tensor:
+        return self.backend.sensordata[:, self.idx.sensors[f"contact/{name}"].start] > 0
+
+    def held(self) -> torch.Tensor:
+        """(N, 2) bool: spoon held by both spoon-arm fingers, cup by both cup-arm fingers."""
+        return torch.stack([self.contact_found("spoon_arm/left_spoon") & self.contact_found("spoon_arm/right_spoon"),
+                            self.contact_found("cup_arm/left_cup") & self.contact_found("cup_arm/right_cup")], 1)
+
+    def object_heights(self) -> torch.Tensor:
+        """(N, 2) height of spoon and cup above their rest height."""
+        q = self.backend.qpos
+        return torch.stack([q[:, self.idx.spoon_qpos[2]], q[:, self.idx.cup_qpos[2]]], 1) - self.rest_z
+
+    def cup_tilt_cos(self) -> torch.Tensor:
+        """Cosine of the angle between the cup's axis and world up (from its quaternion)."""
+        w, x, y, z = self.backend.qpos[:, self.idx.cup_qpos[3:]].unbind(1)
+        return 1 - 2 * (x * x + y * y)
+
+    def failures(self) -> dict[str, torch.Tensor]:
+        b, c = self.backend, self.cfg
+        h = self.object_heights()
+        finite = torch.isfinite(b.qpos).all(1) & torch.isfinite(b.qvel).all(1)
+        # MuJoCo resets a diverging world itself and counts a warning; a new warning is a fault.
+        return {
+            "dropped": (h < -c.fall_margin).any(1),
+            "cup_tipped": self.cup_tilt_cos() < math.cos(math.radians(c.cup_fail_tilt_deg)),
+            "ejected": (h > c.max_object_height).any(1),
+            "physics_fault": ~finite | (b.warnings > self.warnings_seen),
+        }
+
     def evaluate(self) -> StepResult:
-        n = self.backend.num_envs
+        n, c = self.backend.num_envs, self.cfg
+        fails = self.failures()
+        self.warnings_seen.copy_(self.backend.warnings)
+        failure = torch.stack(list(fails.values()), 1).any(1)
+        lifted_and_held = (self.held() & (self.object_heights() >= c.lift_height)).all(1) & ~failure
+        if c.stage == "grasp_lift":
+            self.success_streak = torch.where(lifted_and_held, self.success_streak + 1, 0)
+        success = self.success_streak >= c.success_hold_steps
+        terminated = failure | (success & c.terminate_on_success)
         zeros = torch.zeros(n, dtype=torch.float32, device=self.device)
-        false = torch.zeros(n, dtype=torch.bool, device=self.device)
-        return StepResult(reward=zeros, terminated=false, success=false.clone())
+        extras = {"failure": failure, "grasp_lift_now": lifted_and_held,
+                  **{f"failure/{k}": v for k, v in fails.items()}}
+        return StepResult(reward=zeros, terminated=terminated, success=success, extras=extras)

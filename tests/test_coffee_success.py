@@ -1,0 +1,133 @@
+"""Stage-1 success and failure predicates on states that should and should not count."""
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+import mixline
+from mixline.control.grasp import grasp_waypoints
+
+HOLD = 10
+
+
+def make(**kw):
+    env = mixline.make_env("coffee/grasp_lift", num_envs=1, seed=0, joint_noise=0.0, num_threads=1,
+                           success_hold_steps=HOLD, episode_length=2000, **kw)
+    env.reset()
+    return env
+
+
+def drive(env, arms, close=True, lift=0.15, hold_steps=60):
+    """Scripted grasp (and lift) with the given arms through the env's joint targets."""
+    d = env.backend.datas[0]
+    plans = {obj: grasp_waypoints(obj, d.site(f"{obj}_grasp").xpos.copy(), lift=lift) for obj in arms}
+    zero = torch.zeros(1, 18)
+    log = []
+
+    def go(key_from, key_to, fingers, steps):
+        for k in range(steps):
+            f = min(1.0, (k + 1) / (0.8 * steps))
+            for obj, (pre, at, up) in plans.items():
+                wp = {"pre": pre, "at": at, "up": up}
+                col = 0 if obj == "spoon" else 9
+                env.task.targets[0, col:col + 7] = torch.tensor(wp[key_from] + (wp[key_to] - wp[key_from]) * f)
+                env.task.targets[0, col + 7:col + 9] = fingers
+            _, _, term, _, info = env.step(zero)
+            log.append((bool(info["grasp_lift_now"][0]), bool(info["success"][0]), bool(term[0])))
+
+    for obj, (pre, *_ ) in plans.items():  # start above the object
+        col = 0 if obj == "spoon" else 9
+        env.task.targets[0, col:col + 7] = torch.tensor(pre)
+    go("pre", "pre", 0.04, 40)
+    go("pre", "at", 0.04, 40)
+    go("at", "at", 0.04, 30)
+    go("at", "at", 0.0 if close else 0.04, 30)
+    go("at", "up", 0.0 if close else 0.04, 70)
+    go("up", "up", 0.0 if close else 0.04, hold_steps)
+    return log
+
+
+def test_both_objects_held_and_lifted_succeeds_after_hold_steps():
+    env = make()
+    log = drive(env, ["spoon", "cup"])
+    now = [x[0] for x in log]
+    succ = [x[1] for x in log]
+    assert not any(x[2] for x in log), "no failure termination while grasping"
+    first = now.index(True)
+    assert not any(succ[:first + HOLD - 1]), "success needs HOLD consecutive steps"
+    assert succ[first + HOLD - 1] and succ[-1]
+    env.close()
+
+
+@pytest.mark.parametrize("case", ["fingers_open", "only_spoon", "only_cup", "lifted_5cm"])
+def test_incomplete_grasp_lift_does_not_count(case):
+    env = make()
+    if case == "fingers_open":
+        log = drive(env, ["spoon", "cup"], close=False)
+    elif case == "lifted_5cm":
+        log = drive(env, ["spoon", "cup"], lift=0.05)
+    else:
+        log = drive(env, ["spoon" if case == "only_spoon" else "cup"])
+    assert not any(x[0] or x[1] for x in log)
+    env.close()
+
+
+def _edit_state(env, fn):
+    m = env.mj_model
+    st = env.get_physics_state([0])
+    d = mujoco.MjData(m)
+    mujoco.mj_setState(m, d, st[0], mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    fn(m, d)
+    mujoco.mj_getState(m, d, st[0], mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    env.set_physics_state([0], st)
+
+
+@pytest.mark.parametrize("failure", ["dropped", "cup_tipped", "ejected"])
+def test_failures_terminate_and_are_named(failure):
+    env = make()
+    env.step(torch.zeros(1, 18))
+
+    def edit(m, d):
+        spoon = m.joint("spoon").qposadr[0]
+        cup = m.joint("cup").qposadr[0]
+        if failure == "dropped":
+            d.qpos[spoon:spoon + 3] = [0.3, 0.6, 0.003]  # spoon lying on the table, off its rest
+        elif failure == "cup_tipped":
+            a = np.radians(75)  # tilted 75 degrees about x, standing a little above its shelf
+            d.qpos[cup + 2] += 0.05
+            d.qpos[cup + 3:cup + 7] = [np.cos(a / 2), np.sin(a / 2), 0, 0]
+        else:
+            d.qpos[cup + 2] = 1.5
+
+    _edit_state(env, edit)
+    _, _, term, trunc, info = env.step(torch.zeros(1, 18))
+    assert bool(term[0]) and not bool(trunc[0])
+    assert bool(info[f"failure/{failure}"][0])
+    assert "final_obs" in info  # auto-reset happened
+    env.close()
+
+
+def test_tilt_below_limit_and_resting_objects_are_not_failures():
+    env = make()
+    def edit(m, d):
+        cup = m.joint("cup").qposadr[0]
+        a = np.radians(30)
+        d.qpos[cup + 2] += 0.03
+        d.qpos[cup + 3:cup + 7] = [np.cos(a / 2), np.sin(a / 2), 0, 0]
+    _edit_state(env, edit)
+    _, _, term, _, info = env.step(torch.zeros(1, 18))
+    assert not bool(term[0]) and not bool(info["failure"][0])
+    env.close()
+
+
+def test_physics_fault_in_one_world_terminates_only_that_world():
+    env = mixline.make_env("coffee/grasp_lift", num_envs=3, seed=0, num_threads=1)
+    env.reset()
+    env.step(torch.zeros(3, 18))
+    env.backend.datas[1].qvel[:] = np.nan  # diverged world; MuJoCo resets it and warns
+    _, _, term, _, info = env.step(torch.zeros(3, 18))
+    assert term.tolist() == [False, True, False]
+    assert info["failure/physics_fault"].tolist() == [False, True, False]
+    obs, _, term, *_ = env.step(torch.zeros(3, 18))
+    assert torch.isfinite(obs).all() and not term.any()
+    env.close()
