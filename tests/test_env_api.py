@@ -36,7 +36,7 @@ def test_observation_layout_matches_simulator_state(env):
     obs, *_ = env.step(rand_actions(4, 1)[0])
     m, d = env.mj_model, env.backend.datas[2]
     o = obs[2].double()
-    sl = lambda k: slice(*OBS_LAYOUT[k])  # noqa: E731
+    sl = lambda k: slice(*OBS_LAYOUT[k])
     assert sum(b - a for a, b in OBS_LAYOUT.values()) == 74
     arm_q = [d.joint(f"{arm}{j}").qpos[0] for arm in ("spoon_arm/", "cup_arm/")
              for j in [f"joint{i}" for i in range(1, 8)] + ["finger_left", "finger_right"]]

@@ -5,8 +5,8 @@ For each thread count T (1, the powers of two below `threads`, and `threads`) tw
 * env: `BatchedEnv.step` with random actions in [-1, 1] (a bank generated up front and cycled), on
   an env made with `num_threads=T`; reported as env steps/s (batch steps x num_envs per second).
 * raw: plain `mujoco.mj_step(m, d, substeps)` on N `MjData` copies of that env's current worlds
-  (`get_physics_state` + `mj_setState`, the env's controls held), split into the same chunks over a
-  `ThreadPoolExecutor` of T threads as the backend does, and nothing else. Reported as physics
+  (`get_physics_state` + `mj_setState`, the env's controls held), scheduled over T threads by the
+  backend's own `WorldPool`, and nothing else. Reported as physics
   steps/s (`mj_step` substeps) and, divided by substeps, as raw env-equivalent steps/s.
 
 The measurements are interleaved, because a shared machine is noisy: in each repeat every
@@ -23,7 +23,6 @@ import os
 import platform
 import statistics
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import mujoco
@@ -31,8 +30,7 @@ import numpy as np
 import torch
 
 from mixline.config import ConfigError
-
-FULL_PHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+from mixline.sim.cpu import FULL_PHYSICS, WorldPool
 
 # Bars from the issue: at 64 envs and 2 threads, env >= 0.8 x raw, and 2-thread env >= 1.7 x 1-thread.
 RATIO_BAR = 0.8
@@ -86,16 +84,13 @@ def thread_counts(threads: int) -> list[int]:
 
 
 class RawStepper:
-    """N `MjData` stepped by plain `mj_step(m, d, substeps)`, chunked over T threads like `CpuBackend`."""
+    """N `MjData` stepped by plain `mj_step(m, d, substeps)` on the same `WorldPool` as `CpuBackend`."""
 
     def __init__(self, model: mujoco.MjModel, num_envs: int, substeps: int, num_threads: int):
         self.model = model
         self.substeps = substeps
         self.datas = [mujoco.MjData(model) for _ in range(num_envs)]
-        self.num_threads = min(num_threads, num_envs)
-        self._chunks = [[self.datas[i] for i in c]
-                        for c in np.array_split(np.arange(num_envs), self.num_threads) if len(c)]
-        self._pool = ThreadPoolExecutor(self.num_threads) if self.num_threads > 1 else None
+        self._pool = WorldPool(num_envs, num_threads)  # the backend's scheduling, nothing else
 
     def load(self, states: np.ndarray, ctrl: np.ndarray) -> None:
         """Copy full physics states (mjSTATE_FULLPHYSICS rows) and controls into the worlds."""
@@ -106,22 +101,16 @@ class RawStepper:
             d.ctrl[:] = c
             mujoco.mj_forward(m, d)
 
-    def _step_chunk(self, datas) -> None:
-        m, n = self.model, self.substeps
-        for d in datas:
-            mujoco.mj_step(m, d, n)
+    def _step_block(self, ids) -> None:
+        m, n, datas = self.model, self.substeps, self.datas
+        for i in ids:
+            mujoco.mj_step(m, datas[i], n)
 
     def step(self) -> None:
-        if self._pool is None:
-            self._step_chunk(self._chunks[0])
-        else:
-            for f in [self._pool.submit(self._step_chunk, c) for c in self._chunks]:
-                f.result()
+        self._pool.run(self._step_block)
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        self._pool.close()
 
 
 def _system_busy_s() -> float | None:

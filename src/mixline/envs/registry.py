@@ -9,7 +9,6 @@ from mixline.config import ConfigError, apply_overrides
 def _make_coffee(stage: str):
     def factory(num_envs: int, seed: int, device: str, overrides: dict):
         from mixline.envs.batched import BatchedEnv
-        from mixline.sim.cpu import CpuBackend
         from mixline.sim.scene import PhysicsOptions, build_coffee_model
         from mixline.tasks.coffee import STAGE_DEFAULTS, CoffeeConfig, CoffeeTask
 

@@ -16,6 +16,38 @@ import torch
 FULL_PHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
+class WorldPool:
+    """Runs `fn(block_of_world_ids)` over all worlds on T threads, the calling thread included.
+
+    Worlds are handed out in small blocks from a shared iterator (next() is atomic under the GIL):
+    waking a pool thread costs 0.1-0.8 ms on a VM, and a static split leaves one thread idle while
+    the other finishes its chunk."""
+
+    def __init__(self, num_worlds: int, num_threads: int, block: int = 4):
+        self.num_threads = max(1, min(num_threads, num_worlds))
+        self.blocks = [b for b in np.array_split(np.arange(num_worlds), max(1, num_worlds // block)) if len(b)]
+        self._pool = ThreadPoolExecutor(self.num_threads - 1) if self.num_threads > 1 else None
+
+    def run(self, fn) -> None:
+        blocks = iter(self.blocks)
+
+        def work():
+            for ids in blocks:
+                fn(ids)
+
+        if self._pool is None:
+            return work()
+        futures = [self._pool.submit(work) for _ in range(self.num_threads - 1)]
+        work()
+        for f in futures:
+            f.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
 def default_threads() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
@@ -24,7 +56,7 @@ class CpuBackend:
     """Owns N `MjData` copies of one model and the torch-visible buffers of their state.
 
     Buffers (leading dim N, float64, shared with numpy): `qpos, qvel, ctrl, site_xpos, site_xmat,
-    sensordata`. `ctrl` is read at every `step()`; the others are written after it.
+    sensordata, time`. `ctrl` is read at every `step()`; the others are written after it.
     """
 
     device = torch.device("cpu")
@@ -48,45 +80,43 @@ class CpuBackend:
             "site_xpos": np.zeros((num_envs, m.nsite, 3)),
             "site_xmat": np.zeros((num_envs, m.nsite, 9)),
             "sensordata": np.zeros((num_envs, m.nsensordata)),
-            "warnings": np.zeros(num_envs, dtype=np.int64),
+            "time": np.zeros(num_envs),  # a world MuJoCo reset after diverging jumps back to 0
         }
         for name, arr in self._np.items():
             setattr(self, name, torch.from_numpy(arr))
-        self._chunks = [c for c in np.array_split(np.arange(num_envs), self.num_threads) if len(c)]
-        self._pool = ThreadPoolExecutor(self.num_threads) if self.num_threads > 1 else None
+        self._pool = WorldPool(num_envs, self.num_threads)
+        # Per-world views of the MjData arrays, fetched once (attribute access costs per call).
+        self._views = [(d, d.ctrl, d.qpos, d.qvel, d.site_xpos, d.site_xmat, d.sensordata) for d in self.datas]
         for d in self.datas:
             mujoco.mj_forward(m, d)
-        self._gather(np.arange(num_envs))
+        self._gather(range(num_envs))
 
     # -- hot path ---------------------------------------------------------------------------
     def _gather(self, ids) -> None:
         b = self._np
+        qpos, qvel, sx, sm, sd, t = b["qpos"], b["qvel"], b["site_xpos"], b["site_xmat"], b["sensordata"], b["time"]
         for i in ids:
-            d = self.datas[i]
-            b["qpos"][i] = d.qpos
-            b["qvel"][i] = d.qvel
-            b["site_xpos"][i] = d.site_xpos
-            b["site_xmat"][i] = d.site_xmat
-            b["sensordata"][i] = d.sensordata
-            b["warnings"][i] = d.warning.number.sum()
+            d, _, dq, dv, dsx, dsm, dsd = self._views[i]
+            qpos[i] = dq
+            qvel[i] = dv
+            sx[i] = dsx
+            sm[i] = dsm
+            sd[i] = dsd
+            t[i] = d.time
 
-    def _step_chunk(self, ids) -> None:
-        m, ctrl, n = self.model, self._np["ctrl"], self.substeps
+    def _step_block(self, ids) -> None:
+        m, ctrl, n, views = self.model, self._np["ctrl"], self.substeps, self._views
         for i in ids:
-            d = self.datas[i]
-            d.ctrl[:] = ctrl[i]
+            d, dctrl = views[i][0], views[i][1]
+            dctrl[:] = ctrl[i]
             mujoco.mj_step(m, d, n)
-            # mj_step leaves positions-dependent quantities at the start of its last substep;
+            # mj_step leaves position-dependent quantities at the start of its last substep;
             # refresh the kinematics so site poses match the returned qpos.
             mujoco.mj_kinematics(m, d)
         self._gather(ids)
 
     def step(self) -> None:
-        if self._pool is None:
-            self._step_chunk(self._chunks[0])
-        else:
-            for f in [self._pool.submit(self._step_chunk, c) for c in self._chunks]:
-                f.result()
+        self._pool.run(self._step_block)
 
     # -- resets and state -------------------------------------------------------------------
     def reset_to(self, env_ids, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray) -> None:
@@ -124,9 +154,7 @@ class CpuBackend:
         self._gather(ids)
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        self._pool.close()
 
 
 def _as_ids(env_ids) -> np.ndarray:

@@ -23,7 +23,7 @@ class SceneIndex:
     sensors: dict[str, slice]  # contact sensors: 4 values each (found, force xyz)
 
     @classmethod
-    def from_model(cls, m: mujoco.MjModel) -> "SceneIndex":
+    def from_model(cls, m: mujoco.MjModel) -> SceneIndex:
         def jid(name):
             return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
 
@@ -36,7 +36,7 @@ class SceneIndex:
         for i in range(m.nsensor):
             a, n = m.sensor_adr[i], m.sensor_dim[i]
             sensors[m.sensor(i).name] = slice(int(a), int(a + n))
-        free = lambda name: m.jnt_qposadr[jid(name)] + np.arange(7)  # noqa: E731
-        t = lambda x: torch.as_tensor(np.asarray(x))  # noqa: E731
+        free = lambda name: m.jnt_qposadr[jid(name)] + np.arange(7)
+        t = lambda x: torch.as_tensor(np.asarray(x))
         return cls(t(qadr), t(dadr), t(ranges[:, 0]), t(ranges[:, 1]), t(free("spoon")), t(free("cup")),
                    sites, sensors)

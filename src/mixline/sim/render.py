@@ -81,7 +81,7 @@ class Renderer:
             self._r = None
             self._key = None
 
-    def __enter__(self) -> "Renderer":
+    def __enter__(self) -> Renderer:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -10,7 +10,6 @@ import math
 from dataclasses import dataclass
 
 import mujoco
-import numpy as np
 
 from mixline.sim import franka
 

@@ -49,7 +49,11 @@ class CoffeeTask(Task):
         self.site = {name: k for name, k in i.sites.items()}
         n = backend.num_envs
         self.success_streak = torch.zeros(n, dtype=torch.long, device=dev)
-        self.warnings_seen = backend.warnings.clone()
+        self.time_seen = backend.time.clone()
+        found = [i.sensors[f"contact/{a}{side}_{o}"].start for a, o in (("spoon_arm/", "spoon"), ("cup_arm/", "cup"))
+                 for side in ("left", "right")]
+        self.finger_found_col = torch.tensor(found, device=dev)  # (spoon L, spoon R, cup L, cup R)
+        self.object_z_adr = torch.stack([i.spoon_qpos[2], i.cup_qpos[2]]).to(dev)
         self.rest_z = torch.tensor([scene.SPOON_POS[2], scene.CUP_POS[2]], dtype=torch.float64, device=dev)
 
     # -- resets -----------------------------------------------------------------------------
@@ -70,7 +74,7 @@ class CoffeeTask(Task):
     def after_reset(self, env_ids: torch.Tensor) -> None:
         """Clear per-episode bookkeeping of envs whose physics state was just replaced."""
         self.success_streak[env_ids] = 0
-        self.warnings_seen[env_ids] = self.backend.warnings[env_ids]
+        self.time_seen[env_ids] = self.backend.time[env_ids]
 
     # -- control ----------------------------------------------------------------------------
     def apply_actions(self, actions: torch.Tensor) -> None:
@@ -92,18 +96,14 @@ class CoffeeTask(Task):
                                   b.qpos[:, i.spoon_qpos], b.qpos[:, i.cup_qpos], self.cfg.obs_clip)
 
     # -- success and failure ----------------------------------------------------------------
-    def contact_found(self, name: str) -> torch.Tensor:
-        return self.backend.sensordata[:, self.idx.sensors[f"contact/{name}"].start] > 0
-
     def held(self) -> torch.Tensor:
         """(N, 2) bool: spoon held by both spoon-arm fingers, cup by both cup-arm fingers."""
-        return torch.stack([self.contact_found("spoon_arm/left_spoon") & self.contact_found("spoon_arm/right_spoon"),
-                            self.contact_found("cup_arm/left_cup") & self.contact_found("cup_arm/right_cup")], 1)
+        found = self.backend.sensordata[:, self.finger_found_col] > 0
+        return found.view(-1, 2, 2).all(2)
 
     def object_heights(self) -> torch.Tensor:
         """(N, 2) height of spoon and cup above their rest height."""
-        q = self.backend.qpos
-        return torch.stack([q[:, self.idx.spoon_qpos[2]], q[:, self.idx.cup_qpos[2]]], 1) - self.rest_z
+        return self.backend.qpos[:, self.object_z_adr] - self.rest_z
 
     def cup_tilt_cos(self) -> torch.Tensor:
         """Cosine of the angle between the cup's axis and world up (from its quaternion)."""
@@ -114,18 +114,18 @@ class CoffeeTask(Task):
         b, c = self.backend, self.cfg
         h = self.object_heights()
         finite = torch.isfinite(b.qpos).all(1) & torch.isfinite(b.qvel).all(1)
-        # MuJoCo resets a diverging world itself and counts a warning; a new warning is a fault.
+        # MuJoCo resets a diverging world itself (with a warning): its clock jumps back to 0.
         return {
             "dropped": (h < -c.fall_margin).any(1),
             "cup_tipped": self.cup_tilt_cos() < math.cos(math.radians(c.cup_fail_tilt_deg)),
             "ejected": (h > c.max_object_height).any(1),
-            "physics_fault": ~finite | (b.warnings > self.warnings_seen),
+            "physics_fault": ~finite | (b.time < self.time_seen + 0.5 * c.control_dt),
         }
 
     def evaluate(self) -> StepResult:
         n, c = self.backend.num_envs, self.cfg
         fails = self.failures()
-        self.warnings_seen.copy_(self.backend.warnings)
+        self.time_seen.copy_(self.backend.time)
         failure = torch.stack(list(fails.values()), 1).any(1)
         lifted_and_held = (self.held() & (self.object_heights() >= c.lift_height)).all(1) & ~failure
         if c.stage == "grasp_lift":
