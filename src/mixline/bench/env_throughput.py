@@ -5,7 +5,7 @@ For each thread count T (1, the powers of two below `threads`, and `threads`) tw
 * env: `BatchedEnv.step` with random actions in [-1, 1] (a bank generated up front and cycled), on
   an env made with `num_threads=T`; reported as env steps/s (batch steps x num_envs per second).
 * raw: plain `mujoco.mj_step(m, d, substeps)` on N `MjData` copies of that env's current worlds
-  (`get_physics_state` + `mj_setState`, the env's controls held), scheduled over T threads by the
+  (`get_physics_state` + `mj_setState`, replaying the controls the env's action rule sends for the same action bank), scheduled over T threads by the
   backend's own `WorldPool`, and nothing else. Reported as physics
   steps/s (`mj_step` substeps) and, divided by substeps, as raw env-equivalent steps/s.
 
@@ -92,25 +92,43 @@ class RawStepper:
         self.datas = [mujoco.MjData(model) for _ in range(num_envs)]
         self._pool = WorldPool(num_envs, num_threads)  # the backend's scheduling, nothing else
 
-    def load(self, states: np.ndarray, ctrl: np.ndarray) -> None:
-        """Copy full physics states (mjSTATE_FULLPHYSICS rows) and controls into the worlds."""
+    def load(self, states: np.ndarray, controls: np.ndarray) -> None:
+        """Copy full physics states (mjSTATE_FULLPHYSICS rows) into the worlds; `controls` (K, N, nu)
+        is the control sequence replayed by `step(k)` (cycled), as the env would have sent it."""
         m = self.model
-        for d, s, c in zip(self.datas, states, ctrl):
+        for d, s in zip(self.datas, states):
             mujoco.mj_resetData(m, d)
             mujoco.mj_setState(m, d, s, FULL_PHYSICS)
-            d.ctrl[:] = c
             mujoco.mj_forward(m, d)
+        self.controls = controls
+        self._k = 0
 
     def _step_block(self, ids) -> None:
-        m, n, datas = self.model, self.substeps, self.datas
+        m, n, datas, ctrl = self.model, self.substeps, self.datas, self.controls[self._k % len(self.controls)]
         for i in ids:
-            mujoco.mj_step(m, datas[i], n)
+            d = datas[i]
+            d.ctrl[:] = ctrl[i]
+            mujoco.mj_step(m, d, n)
 
-    def step(self) -> None:
+    def step(self, k: int) -> None:
+        self._k = k
         self._pool.run(self._step_block)
 
     def close(self) -> None:
         self._pool.close()
+
+
+def _control_sequence(env, bank) -> np.ndarray:
+    """The controls (K, N, nu) the env's task sends for the actions in `bank`, from its current
+    targets; the task's state is restored afterwards."""
+    task, ctrl = env.task, env.backend.ctrl
+    saved_targets, saved_ctrl = task.targets.clone(), ctrl.clone()
+    out = []
+    for a in bank:
+        task.apply_actions(a)
+        out.append(ctrl.numpy().copy())
+    task.targets, ctrl[:] = saved_targets, saved_ctrl
+    return np.stack(out)
 
 
 def _system_busy_s() -> float | None:
@@ -226,9 +244,10 @@ def run_benchmark(cfg: BenchConfig, log=None) -> dict:
 
         def raw_slice(t: int, seconds: float, warmup: int):
             env, raw = envs[t], raws[t]
-            # The env's current worlds and held controls, so both step the same contacts and poses.
-            raw.load(env.get_physics_state(ids), env.backend.ctrl.numpy())
-            out = _timed(lambda k: raw.step(), seconds, warmup)
+            # The env's current worlds and the controls its action rule would send for the same action
+            # bank, so both step the same contacts, poses and motions.
+            raw.load(env.get_physics_state(ids), _control_sequence(env, bank))
+            out = _timed(raw.step, seconds, warmup)
             warnings["raw"] += int(_warning_counts(raw.datas).sum())  # load() reset the counters
             return out
 

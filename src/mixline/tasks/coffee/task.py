@@ -47,12 +47,16 @@ class CoffeeTask(Task):
         self.targets = self.home_q.repeat(backend.num_envs, 1)
         self.revolute = torch.tensor(([1.0] * 7 + [0.0] * 2) * 2, dtype=torch.float64, device=dev)
         self.site = {name: k for name, k in i.sites.items()}
+        self.obs_sites = torch.tensor([[self.site["spoon_grasp"], self.site["cup_grasp"]],
+                                       [self.site["spoon_arm/grip"], self.site["cup_arm/grip"]]], device=dev)
+        self.object_qpos = torch.cat([i.spoon_qpos, i.cup_qpos]).to(dev)
         n = backend.num_envs
         self.success_streak = torch.zeros(n, dtype=torch.long, device=dev)
         self.time_seen = backend.time.clone()
         found = [i.sensors[f"contact/{a}{side}_{o}"].start for a, o in (("spoon_arm/", "spoon"), ("cup_arm/", "cup"))
                  for side in ("left", "right")]
         self.finger_found_col = torch.tensor(found, device=dev)  # (spoon L, spoon R, cup L, cup R)
+        self.cup_quat_xy = i.cup_qpos[4:6].to(dev)
         self.object_z_adr = torch.stack([i.spoon_qpos[2], i.cup_qpos[2]]).to(dev)
         self.rest_z = torch.tensor([scene.SPOON_POS[2], scene.CUP_POS[2]], dtype=torch.float64, device=dev)
 
@@ -83,17 +87,13 @@ class CoffeeTask(Task):
         self.backend.ctrl[:] = self.targets
 
     # -- observation ------------------------------------------------------------------------
-    def site_pos(self, name: str) -> torch.Tensor:
-        return self.backend.site_xpos[:, self.site[name]]
-
     def observe(self) -> torch.Tensor:
-        b, i = self.backend, self.idx
-        q = b.qpos[:, self.q_adr]
-        qd = b.qvel[:, self.qd_adr]
-        spoon_rel = self.site_pos("spoon_grasp") - self.site_pos("spoon_arm/grip")
-        cup_rel = self.site_pos("cup_grasp") - self.site_pos("cup_arm/grip")
-        return coffee_observation(q, qd, self.q_low, self.q_high, spoon_rel, cup_rel,
-                                  b.qpos[:, i.spoon_qpos], b.qpos[:, i.cup_qpos], self.cfg.obs_clip)
+        b = self.backend
+        # Object grasp sites minus gripper sites, spoon then cup, in one gather.
+        rel = b.site_xpos[:, self.obs_sites[0]] - b.site_xpos[:, self.obs_sites[1]]
+        poses = b.qpos[:, self.object_qpos]
+        return coffee_observation(b.qpos[:, self.q_adr], b.qvel[:, self.qd_adr], self.q_low, self.q_high,
+                                  rel[:, 0], rel[:, 1], poses[:, :7], poses[:, 7:], self.cfg.obs_clip)
 
     # -- success and failure ----------------------------------------------------------------
     def held(self) -> torch.Tensor:
@@ -107,13 +107,13 @@ class CoffeeTask(Task):
 
     def cup_tilt_cos(self) -> torch.Tensor:
         """Cosine of the angle between the cup's axis and world up (from its quaternion)."""
-        w, x, y, z = self.backend.qpos[:, self.idx.cup_qpos[3:]].unbind(1)
-        return 1 - 2 * (x * x + y * y)
+        xy = self.backend.qpos[:, self.cup_quat_xy]
+        return 1 - 2 * (xy * xy).sum(1)
 
     def failures(self) -> dict[str, torch.Tensor]:
         b, c = self.backend, self.cfg
         h = self.object_heights()
-        finite = torch.isfinite(b.qpos).all(1) & torch.isfinite(b.qvel).all(1)
+        finite = torch.isfinite(b.qpos.sum(1) + b.qvel.sum(1))  # NaN and inf survive the sums
         # MuJoCo resets a diverging world itself (with a warning): its clock jumps back to 0.
         return {
             "dropped": (h < -c.fall_margin).any(1),
