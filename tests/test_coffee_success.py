@@ -131,3 +131,30 @@ def test_physics_fault_in_one_world_terminates_only_that_world():
     obs, _, term, *_ = env.step(torch.zeros(3, 18))
     assert torch.isfinite(obs).all() and not term.any()
     env.close()
+
+
+def test_full_task_advances_through_the_stages_in_order(monkeypatch):
+    """coffee/full: stage k+1 counts only after stage k succeeded; conditions are scripted here."""
+    from mixline.tasks.coffee import success as S
+    script = {"lift": False, "insert": False, "turns": 0.0}
+    monkeypatch.setattr(S, "lifted_and_held", lambda st, h: torch.tensor([script["lift"]]))
+    monkeypatch.setattr(S, "inserted", lambda st, d, u: torch.tensor([script["insert"]]))
+    monkeypatch.setattr(S.Progress, "stir", lambda self, st, stirring: torch.where(
+        stirring, torch.tensor([script["turns"]], dtype=torch.float64), 0.0))
+    env = mixline.make_env("coffee/full", num_envs=1, seed=0, success_hold_steps=3, drop_grace_steps=10**6)
+    env.reset()
+
+    def run(steps, **cond):
+        script.update(cond)
+        for _ in range(steps):
+            _, _, term, _, info = env.step(torch.zeros(1, 18))
+        return int(info["stage_reached"][0]), bool(info["success"][0])
+
+    assert run(5, insert=True, turns=2.0) == (0, False)  # inserting before grasping counts for nothing
+    assert run(2, lift=True, insert=False) == (0, False)  # held for 2 of 3 steps
+    assert run(1) == (1, False)
+    assert run(2, lift=False, insert=True) == (1, False)  # the insert streak starts afresh
+    assert run(1) == (2, False)
+    assert run(1, turns=0.5) == (2, False)
+    assert run(1, turns=1.0) == (3, True)
+    env.close()

@@ -109,6 +109,9 @@ def panda_body_xml(prefix: str, pos, quat, material: str = "panda_white") -> str
         out.append(f'<geom name="{prefix}pad_{side}" type="box" size="0.009 0.003 0.012" '
                    f'pos="0 {sign * 0.003} {TCP_OFFSET - FINGER_ORIGIN:.4f}" mass="{FINGER_MASS * 0.3:.4f}" '
                    f'friction="1.5 0.02 0.0002" condim="4" solref="0.01 1" material="panda_pad"/>')
+        # Centre of the pad's inner face: where the finger touches a grasped object.
+        out.append(f'<site name="{prefix}pad_{side}" pos="0 0 {TCP_OFFSET - FINGER_ORIGIN:.4f}" size="0.003" '
+                   f'group="4"/>')
         out.append("</body>")
     out.append("</body>")
     out.extend(closing)

@@ -19,6 +19,8 @@ class SceneIndex:
     q_high: torch.Tensor  # (18,)
     spoon_qpos: torch.Tensor  # (7,) free joint: pos, quat (w, x, y, z)
     cup_qpos: torch.Tensor  # (7,)
+    spoon_dof0: torch.Tensor  # first dof address of the spoon's free joint (linear velocity xyz, then angular)
+    cup_dof0: torch.Tensor
     sites: dict[str, int]
     sensors: dict[str, slice]  # contact sensors: 4 values each (found, force xyz)
 
@@ -38,5 +40,6 @@ class SceneIndex:
             sensors[m.sensor(i).name] = slice(int(a), int(a + n))
         free = lambda name: m.jnt_qposadr[jid(name)] + np.arange(7)
         t = lambda x: torch.as_tensor(np.asarray(x))
+        dof0 = lambda name: t(m.jnt_dofadr[jid(name)])  # noqa: E731
         return cls(t(qadr), t(dadr), t(ranges[:, 0]), t(ranges[:, 1]), t(free("spoon")), t(free("cup")),
-                   sites, sensors)
+                   dof0("spoon"), dof0("cup"), sites, sensors)

@@ -27,10 +27,17 @@ class CoffeeConfig:
     lift_height: float = 0.10
     success_hold_steps: int = 10
     terminate_on_success: bool = False
+    # Stage 2: tip at least this far below the rim, inside the cup, cup tilted less than upright_deg.
+    insert_depth: float = 0.01
+    upright_deg: float = 20.0
+    # Stage 3: turns swept by the tip about the cup axis, with spoon-cup contact force below this (N).
+    stir_turns: float = 1.0
+    stir_max_force: float = 5.0
     # Failures (terminations, not time-outs).
     fall_margin: float = 0.05  # an object this far below its rest height has been dropped
     cup_fail_tilt_deg: float = 60.0  # cup tipped over
     max_object_height: float = 1.0  # an object this high above the table has been ejected
+    drop_grace_steps: int = 10  # insert/stir: an object out of its gripper this long has been dropped
 
     def validate(self) -> None:
         require(self.episode_length > 0, f"config key 'episode_length' must be > 0, got {self.episode_length}")

@@ -1,8 +1,7 @@
 """The bimanual coffee task on a batched backend: resets, action mapping, observation,
 success predicates and failure terminations.
 
-Implemented so far: the stage-1 (grasp_lift) success predicate and the failure terminations shared
-by all stages. Stage rewards and the stage 2/3 predicates are not in yet: reward is 0.
+Success predicates: see `success.py`. Stage rewards are not in yet: reward is 0.
 """
 from __future__ import annotations
 
@@ -15,9 +14,12 @@ from mixline.sim import scene
 from mixline.sim.index import SceneIndex
 from mixline.tasks.base import StepResult, Task
 from mixline.tasks.coffee.config import CoffeeConfig
+from mixline.tasks.coffee import success
 from mixline.tasks.coffee.observation import OBS_DIM, coffee_observation
+from mixline.tasks.coffee.state import CoffeeState, StateReader
 
 ACTION_DIM = 18
+STAGES = {"grasp_lift": 0, "insert": 1, "stir": 2, "full": 0}
 
 
 class CoffeeTask(Task):
@@ -51,14 +53,12 @@ class CoffeeTask(Task):
                                        [self.site["spoon_arm/grip"], self.site["cup_arm/grip"]]], device=dev)
         self.object_qpos = torch.cat([i.spoon_qpos, i.cup_qpos]).to(dev)
         n = backend.num_envs
-        self.success_streak = torch.zeros(n, dtype=torch.long, device=dev)
+        self.progress = success.Progress(n, dev)
+        self.unheld = torch.zeros(n, dtype=torch.long, device=dev)
+        self.last_actions = torch.zeros((n, ACTION_DIM), device=dev)
         self.time_seen = backend.time.clone()
-        found = [i.sensors[f"contact/{a}{side}_{o}"].start for a, o in (("spoon_arm/", "spoon"), ("cup_arm/", "cup"))
-                 for side in ("left", "right")]
-        self.finger_found_col = torch.tensor(found, device=dev)  # (spoon L, spoon R, cup L, cup R)
-        self.cup_quat_xy = i.cup_qpos[4:6].to(dev)
-        self.object_z_adr = torch.stack([i.spoon_qpos[2], i.cup_qpos[2]]).to(dev)
         self.rest_z = torch.tensor([scene.SPOON_POS[2], scene.CUP_POS[2]], dtype=torch.float64, device=dev)
+        self.reader = StateReader(i, backend, self.q_adr, self.qd_adr, self.q_low, self.q_high, self.rest_z)
 
     # -- resets -----------------------------------------------------------------------------
     def reset(self, env_ids: torch.Tensor, generator: torch.Generator) -> None:
@@ -77,11 +77,13 @@ class CoffeeTask(Task):
 
     def after_reset(self, env_ids: torch.Tensor) -> None:
         """Clear per-episode bookkeeping of envs whose physics state was just replaced."""
-        self.success_streak[env_ids] = 0
+        self.progress.reset(env_ids)
+        self.unheld[env_ids] = 0
         self.time_seen[env_ids] = self.backend.time[env_ids]
 
     # -- control ----------------------------------------------------------------------------
     def apply_actions(self, actions: torch.Tensor) -> None:
+        self.last_actions = actions
         self.targets = torch.clamp(self.targets + self.action_gain * actions.to(torch.float64),
                                    self.q_low, self.q_high)
         self.backend.ctrl[:] = self.targets
@@ -96,43 +98,58 @@ class CoffeeTask(Task):
                                   rel[:, 0], rel[:, 1], poses[:, :7], poses[:, 7:], self.cfg.obs_clip)
 
     # -- success and failure ----------------------------------------------------------------
-    def held(self) -> torch.Tensor:
-        """(N, 2) bool: spoon held by both spoon-arm fingers, cup by both cup-arm fingers."""
-        found = self.backend.sensordata[:, self.finger_found_col] > 0
-        return found.view(-1, 2, 2).all(2)
+    def state(self) -> CoffeeState:
+        return self.reader.read(self.last_actions)
 
-    def object_heights(self) -> torch.Tensor:
-        """(N, 2) height of spoon and cup above their rest height."""
-        return self.backend.qpos[:, self.object_z_adr] - self.rest_z
-
-    def cup_tilt_cos(self) -> torch.Tensor:
-        """Cosine of the angle between the cup's axis and world up (from its quaternion)."""
-        xy = self.backend.qpos[:, self.cup_quat_xy]
-        return 1 - 2 * (xy * xy).sum(1)
-
-    def failures(self) -> dict[str, torch.Tensor]:
+    def failures(self, st: CoffeeState) -> dict[str, torch.Tensor]:
         b, c = self.backend, self.cfg
-        h = self.object_heights()
         finite = torch.isfinite(b.qpos.sum(1) + b.qvel.sum(1))  # NaN and inf survive the sums
-        # MuJoCo resets a diverging world itself (with a warning): its clock jumps back to 0.
+        # Once the objects should be in hand, letting go for a moment is a drop too.
+        must_hold = self.progress.stage_reached >= 1 if c.stage == "full" else torch.full_like(
+            finite, c.stage in ("insert", "stir"))
+        self.unheld = torch.where(must_hold & ~st.held.all(1), self.unheld + 1, 0)
         return {
-            "dropped": (h < -c.fall_margin).any(1),
-            "cup_tipped": self.cup_tilt_cos() < math.cos(math.radians(c.cup_fail_tilt_deg)),
-            "ejected": (h > c.max_object_height).any(1),
+            "dropped": (st.obj_height < -c.fall_margin).any(1) | (self.unheld > c.drop_grace_steps),
+            "cup_tipped": ~success.cup_upright(st, c.cup_fail_tilt_deg),
+            "ejected": (st.obj_height > c.max_object_height).any(1),
+            # MuJoCo resets a diverging world itself (with a warning): its clock jumps back to 0.
             "physics_fault": ~finite | (b.time < self.time_seen + 0.5 * c.control_dt),
         }
 
     def evaluate(self) -> StepResult:
-        n, c = self.backend.num_envs, self.cfg
-        fails = self.failures()
+        n, c, prog = self.backend.num_envs, self.cfg, self.progress
+        st = self.state()
+        fails = self.failures(st)
         self.time_seen.copy_(self.backend.time)
         failure = torch.stack(list(fails.values()), 1).any(1)
-        lifted_and_held = (self.held() & (self.object_heights() >= c.lift_height)).all(1) & ~failure
-        if c.stage == "grasp_lift":
-            self.success_streak = torch.where(lifted_and_held, self.success_streak + 1, 0)
-        success = self.success_streak >= c.success_hold_steps
-        terminated = failure | (success & c.terminate_on_success)
+        # The stage each env works on: fixed for a stage task, the next one to do for the full task.
+        full = c.stage == "full"
+        stage = prog.stage_reached.clamp(max=2) if full else torch.full_like(prog.stage_reached, STAGES[c.stage])
+        need = {STAGES[c.stage]} if not full else {0, 1, 2}
+        extras = {}
+        now = torch.zeros(n, dtype=torch.bool, device=self.device)
+        if 0 in need:
+            extras["grasp_lift_now"] = success.lifted_and_held(st, c.lift_height) & ~failure
+            now = torch.where(stage == 0, extras["grasp_lift_now"], now)
+        if need & {1, 2}:
+            extras["insert_now"] = success.inserted(st, c.insert_depth, c.upright_deg) & ~failure
+            now = torch.where(stage == 1, extras["insert_now"], now)
+        held_long = prog.hold(now & (stage < 2), c.success_hold_steps)
+        done = held_long
+        if 2 in need:
+            stirring = extras["insert_now"] & (st.spoon_cup_force < c.stir_max_force) & (stage == 2)
+            extras["stir_turns"] = prog.stir(st, stirring)
+            done = torch.where(stage == 2, extras["stir_turns"] >= c.stir_turns, held_long)
+        if full:
+            done &= prog.stage_reached < 3
+            prog.streak = torch.where(done, 0, prog.streak)  # the next stage starts counting afresh
+            prog.stage_reached = prog.stage_reached + done.long()
+            succeeded = prog.stage_reached >= 3
+        else:
+            prog.stage_reached = torch.where(done, stage + 1, prog.stage_reached)
+            succeeded = prog.stage_reached > stage
+        terminated = failure | (succeeded & c.terminate_on_success)
         zeros = torch.zeros(n, dtype=torch.float32, device=self.device)
-        extras = {"failure": failure, "grasp_lift_now": lifted_and_held,
-                  **{f"failure/{k}": v for k, v in fails.items()}}
-        return StepResult(reward=zeros, terminated=terminated, success=success, extras=extras)
+        extras.update({"failure": failure, "stage_reached": prog.stage_reached.clone(),
+                       **{f"failure/{k}": v for k, v in fails.items()}})
+        return StepResult(reward=zeros, terminated=terminated, success=succeeded, extras=extras)

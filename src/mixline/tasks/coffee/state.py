@@ -1,0 +1,124 @@
+"""`CoffeeState`: the batched quantities reward terms and predicates are written against.
+
+Built once per control step from the backend buffers (no per-env loops); every field has leading
+dimension N. Arm index 0 = spoon arm, 1 = cup arm; object index 0 = spoon, 1 = cup.
+"""
+from __future__ import annotations
+
+from functools import cached_property
+
+import torch
+
+from mixline.sim import scene
+
+ARM_PREFIX = scene.ARMS
+OBJECTS = ("spoon", "cup")
+
+
+class CoffeeState:
+    """Lazily read: each field is computed on first access and cached for this step, so a stage
+    pays only for the quantities its terms use. Fields (leading dimension N):
+
+    q, qd (N, 18): arm joints, spoon arm first (7 revolute + 2 fingers each); q_low, q_high (18,);
+    actions (N, 18) this step's clipped actions; grip_pos (N, 2, 3) TCP of each arm; grip_rot
+    (N, 2, 3, 3) TCP frame (columns x, y = finger axis, z = approach); pad_pos (N, 2, 2, 3) inner
+    face centre of [arm][left, right] pad; grasp_pos (N, 2, 3) grasp sites of spoon, cup; obj_pos,
+    obj_quat (w, x, y, z), obj_rot (spoon x = long axis to the tip, cup z = up), obj_lin_vel;
+    obj_height (N, 2) above the rest height; spoon_tip, cup_rim (N, 3); finger_contact (N, 2, 2)
+    bool and finger_force (N, 2, 2) newtons per [arm][left, right] finger with its own object;
+    arm_table_force, arm_other_object_force (N, 2); arm_arm_force, spoon_cup_force (N,).
+    """
+
+    def __init__(self, reader: "StateReader", actions: torch.Tensor):
+        self._r = reader
+        self._b = reader.backend
+        self.actions = actions
+        self.q_low, self.q_high = reader.q_low, reader.q_high
+
+    def _sites(self, ids):
+        return self._b.site_xpos[:, ids]
+
+    def _frames(self, ids):
+        n = self._b.qpos.shape[0]
+        return self._b.site_xmat[:, ids].view(n, *ids.shape, 3, 3)
+
+    q = cached_property(lambda s: s._b.qpos[:, s._r.q_adr])
+    qd = cached_property(lambda s: s._b.qvel[:, s._r.qd_adr])
+    grip_pos = cached_property(lambda s: s._sites(s._r.grip))
+    grip_rot = cached_property(lambda s: s._frames(s._r.grip))
+    pad_pos = cached_property(lambda s: s._sites(s._r.pads))
+    grasp_pos = cached_property(lambda s: s._sites(s._r.grasp))
+    _obj = cached_property(lambda s: s._b.qpos[:, s._r.obj_qpos])  # (N, 2, 7)
+    obj_pos = cached_property(lambda s: s._obj[..., :3])
+    obj_quat = cached_property(lambda s: s._obj[..., 3:])
+    obj_rot = cached_property(lambda s: s._frames(s._r.grasp))  # grasp sites carry their body's frame
+    obj_lin_vel = cached_property(lambda s: s._b.qvel[:, s._r.obj_dof])
+    obj_height = cached_property(lambda s: s._b.qpos[:, s._r.obj_z] - s._r.rest_z)
+    spoon_tip = cached_property(lambda s: s._b.site_xpos[:, s._r.tip])
+    cup_rim = cached_property(lambda s: s._b.site_xpos[:, s._r.rim])
+    finger_contact = cached_property(lambda s: s._b.sensordata[:, s._r.finger_cols] > 0)
+    finger_force = cached_property(lambda s: s._r.force(s._r.finger_cols))
+    arm_table_force = cached_property(lambda s: s._r.force(s._r.arm_table_cols))
+    arm_other_object_force = cached_property(lambda s: s._r.force(s._r.arm_other_cols))
+    _pairs = cached_property(lambda s: s._r.force(s._r.pair_cols))
+    arm_arm_force = cached_property(lambda s: s._pairs[:, 0])
+    spoon_cup_force = cached_property(lambda s: s._pairs[:, 1])
+
+    @cached_property
+    def held(self) -> torch.Tensor:
+        """(N, 2) bool: each object touched by both fingers of its own gripper."""
+        return self.finger_contact.all(2)
+
+    @cached_property
+    def cup_up(self) -> torch.Tensor:
+        return self.obj_rot[:, 1, :, 2]
+
+    @cached_property
+    def tip_local(self) -> torch.Tensor:
+        """(N, 3) spoon tip in the cup's frame (origin at the centre of its base, z = cup axis)."""
+        rot = self.obj_rot[:, 1]
+        return (rot.transpose(1, 2) @ (self.spoon_tip - self.obj_pos[:, 1]).unsqueeze(-1)).squeeze(-1)
+
+    @cached_property
+    def spoon_axis(self) -> torch.Tensor:
+        return self.obj_rot[:, 0, :, 0]
+
+    def replace(self, **fields) -> "CoffeeState":
+        """A copy with some fields overridden (constructed test states); derived fields recompute."""
+        new = CoffeeState(self._r, self.actions)
+        new._overrides = {**getattr(self, "_overrides", {}), **fields}
+        new.__dict__.update(new._overrides)
+        return new
+
+
+class StateReader:
+    """Resolves the indices once, then reads a `CoffeeState` from a backend every step."""
+
+    def __init__(self, idx, backend, q_adr, qd_adr, q_low, q_high, rest_z):
+        dev = backend.device
+        s = idx.sites
+        t = lambda x: torch.tensor(x, device=dev)  # noqa: E731
+        self.backend = backend
+        self.q_adr, self.qd_adr, self.q_low, self.q_high, self.rest_z = q_adr, qd_adr, q_low, q_high, rest_z
+        self.grip = t([s[f"{a}grip"] for a in ARM_PREFIX])
+        self.pads = t([[s[f"{a}pad_{side}"] for side in ("left", "right")] for a in ARM_PREFIX])
+        self.grasp = t([s[f"{o}_grasp"] for o in OBJECTS])
+        self.tip, self.rim = s["spoon_tip"], s["cup_rim"]
+        self.obj_qpos = torch.stack([idx.spoon_qpos, idx.cup_qpos]).to(dev)  # (2, 7)
+        self.obj_z = self.obj_qpos[:, 2]
+        # linear-velocity dofs of the two free joints (2, 3)
+        self.obj_dof = torch.stack([idx.spoon_dof0, idx.cup_dof0]).to(dev)[:, None] + torch.arange(3, device=dev)
+        force = lambda name: idx.sensors[f"contact/{name}"].start  # noqa: E731
+        self.finger_cols = t([[force(f"{a}{side}_{o}") for side in ("left", "right")]
+                              for a, o in zip(ARM_PREFIX, OBJECTS)])  # (2, 2)
+        self.arm_table_cols = t([force(f"{a}table") for a in ARM_PREFIX])
+        self.arm_other_cols = t([force(f"{ARM_PREFIX[0]}cup"), force(f"{ARM_PREFIX[1]}spoon")])
+        self.pair_cols = t([force("arm_arm"), force("spoon_cup")])
+
+    def force(self, cols: torch.Tensor) -> torch.Tensor:
+        """Norm of the net force of contact sensors starting at `cols` (layout: found, fx, fy, fz)."""
+        idx = cols.unsqueeze(-1) + torch.arange(1, 4, device=cols.device)
+        return self.backend.sensordata[:, idx].norm(dim=-1)
+
+    def read(self, actions: torch.Tensor) -> CoffeeState:
+        return CoffeeState(self, actions)
