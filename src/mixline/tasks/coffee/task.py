@@ -103,17 +103,21 @@ class CoffeeTask(Task):
 
     def failures(self, st: CoffeeState) -> dict[str, torch.Tensor]:
         b, c = self.backend, self.cfg
-        finite = torch.isfinite(b.qpos.sum(1) + b.qvel.sum(1))  # NaN and inf survive the sums
-        # Once the objects should be in hand, letting go for a moment is a drop too.
-        must_hold = self.progress.stage_reached >= 1 if c.stage == "full" else torch.full_like(
-            finite, c.stage in ("insert", "stir"))
-        self.unheld = torch.where(must_hold & ~st.held.all(1), self.unheld + 1, 0)
+        h = st.obj_height
+        dropped = (h < -c.fall_margin).any(1)
+        if c.stage != "grasp_lift":
+            # Once the objects should be in hand, letting go for a moment is a drop too.
+            must_hold = self.progress.stage_reached >= 1 if c.stage == "full" else True
+            self.unheld = torch.where(must_hold & ~st.held.all(1), self.unheld + 1, 0)
+            dropped |= self.unheld > c.drop_grace_steps
         return {
-            "dropped": (st.obj_height < -c.fall_margin).any(1) | (self.unheld > c.drop_grace_steps),
+            "dropped": dropped,
             "cup_tipped": ~success.cup_upright(st, c.cup_fail_tilt_deg),
-            "ejected": (st.obj_height > c.max_object_height).any(1),
-            # MuJoCo resets a diverging world itself (with a warning): its clock jumps back to 0.
-            "physics_fault": ~finite | (b.time < self.time_seen + 0.5 * c.control_dt),
+            "ejected": (h > c.max_object_height).any(1),
+            # NaN/inf survive the sums; MuJoCo resets a diverging world itself (with a warning), so
+            # its clock jumps back to 0.
+            "physics_fault": (~torch.isfinite(b.qpos.sum(1) + b.qvel.sum(1))
+                              | (b.time < self.time_seen + 0.5 * c.control_dt)),
         }
 
     def evaluate(self) -> StepResult:
