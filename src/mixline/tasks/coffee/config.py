@@ -22,6 +22,7 @@ class CoffeeConfig:
     joint_noise: float = 0.05  # uniform reset noise on the default arm pose, rad
     obs_clip: float = 5.0
     num_threads: int = 0  # physics threads; 0 = all cores available to the process
+    state_bank: str = ""  # .npz of saved full physics states to reset from (instead of the home pose)
     # Stage-1 success: both objects held by both fingers of their gripper and lifted this high
     # above their rest height, for this many consecutive control steps.
     lift_height: float = 0.10

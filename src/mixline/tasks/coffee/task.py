@@ -10,6 +10,8 @@ import math
 import numpy as np
 import torch
 
+from mixline.config import ConfigError
+from mixline.data.state_bank import StateBank
 from mixline.sim import scene
 from mixline.sim.index import SceneIndex
 from mixline.tasks.base import StepResult, Task
@@ -58,12 +60,23 @@ class CoffeeTask(Task):
         self.last_actions = torch.zeros((n, ACTION_DIM), device=dev)
         self.time_seen = backend.time.clone()
         self.rest_z = torch.tensor([scene.SPOON_POS[2], scene.CUP_POS[2]], dtype=torch.float64, device=dev)
+        self.bank = StateBank.load(cfg.state_bank, m) if cfg.state_bank else None
+        if self.bank is not None and self.bank.targets.shape[1] != ACTION_DIM:
+            raise ConfigError(f"state bank '{cfg.state_bank}' holds {self.bank.targets.shape[1]} joint targets, "
+                              f"this task has {ACTION_DIM}")
         self.reader = StateReader(i, backend, self.q_adr, self.qd_adr, self.q_low, self.q_high, self.rest_z)
 
     # -- resets -----------------------------------------------------------------------------
     def reset(self, env_ids: torch.Tensor, generator: torch.Generator) -> None:
         n = len(env_ids)
         if n == 0:
+            return
+        if self.bank is not None:
+            rows = self.bank.sample(n, generator)
+            self.backend.set_state(env_ids, self.bank.states[rows])
+            self.targets[env_ids] = torch.as_tensor(self.bank.targets[rows], device=self.device)
+            self.backend.ctrl[env_ids] = self.targets[env_ids]
+            self.after_reset(env_ids)
             return
         noise = (torch.rand((n, ACTION_DIM), generator=generator, dtype=torch.float64, device=self.device)
                  * 2 - 1) * self.cfg.joint_noise * self.revolute  # fingers start open
@@ -82,6 +95,14 @@ class CoffeeTask(Task):
         self.time_seen[env_ids] = self.backend.time[env_ids]
 
     # -- control ----------------------------------------------------------------------------
+    def save_bank(self, env_ids, path, info: dict | None = None):
+        """Save the current physics states and joint targets of `env_ids` as a state bank."""
+        from mixline.data.state_bank import model_signature
+        ids = torch.as_tensor(env_ids).reshape(-1)
+        bank = StateBank(self.backend.get_state(ids), self.targets[ids.to(self.device)].cpu().numpy(),
+                         model_signature(self.backend.model), info or {})
+        return bank.save(path)
+
     def apply_actions(self, actions: torch.Tensor) -> None:
         self.last_actions = actions
         self.targets = torch.clamp(self.targets + self.action_gain * actions.to(torch.float64),
