@@ -1,6 +1,7 @@
 """Configuration of the coffee-stirring tasks (every key overridable via make_env / --set)."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -39,6 +40,30 @@ class CoffeeConfig:
     cup_fail_tilt_deg: float = 60.0  # cup tipped over
     max_object_height: float = 1.0  # an object this high above the table has been ejected
     drop_grace_steps: int = 10  # insert/stir: an object out of its gripper this long has been dropped
+    # Rewards (rewards.py; table in docs/tasks.md): reward = sum of w_<term> * term. Terms are
+    # unweighted and penalties non-negative, so rewards carry positive and penalties negative
+    # weights; any finite number is accepted (0 switches a term off, a flipped sign inverts it).
+    collision_force: float = 50.0  # N: an arm contact above this counts as a collision
+    insert_target_depth: float = 0.04  # m below the rim where insert_depth saturates
+    stage_bonus: float = 1.0  # full task: margin by which a later stage out-pays an earlier one, per step
+    w_distance: float = 2.0  # stage 1 (reference weights, lift re-scaled)
+    w_rotation: float = 0.5
+    w_around: float = 0.25
+    w_finger: float = 5.0
+    w_lift: float = 4.0
+    w_held: float = 1.0  # stages 2 and 3
+    w_insert_xy: float = 3.0
+    w_insert_align: float = 1.0
+    w_insert_depth: float = 4.0
+    w_cup_upright: float = 1.0
+    w_stir_inside: float = 2.0  # stage 3
+    w_stir_progress: float = 20.0
+    w_stir_force: float = -1.0
+    w_cup_still: float = -5.0
+    w_action: float = -0.01  # every stage
+    w_collision: float = -1.0
+    w_fall: float = -10.0
+    w_cup_tilt: float = -2.0
 
     def validate(self) -> None:
         require(self.episode_length > 0, f"config key 'episode_length' must be > 0, got {self.episode_length}")
@@ -52,6 +77,16 @@ class CoffeeConfig:
         require(self.success_hold_steps >= 1,
                 f"config key 'success_hold_steps' must be >= 1, got {self.success_hold_steps}")
         require(self.fall_margin > 0, f"config key 'fall_margin' must be > 0, got {self.fall_margin}")
+        require(self.collision_force >= 0, f"config key 'collision_force' must be >= 0, got {self.collision_force}")
+        require(self.insert_target_depth > 0,
+                f"config key 'insert_target_depth' must be > 0, got {self.insert_target_depth}")
+        require(self.stage_bonus >= 0, f"config key 'stage_bonus' must be >= 0, got {self.stage_bonus}")
+        require(self.stir_max_force > 0, f"config key 'stir_max_force' must be > 0, got {self.stir_max_force}")
+        for key in self.__dataclass_fields__:
+            if key.startswith("w_"):
+                w = getattr(self, key)
+                ok = isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w)
+                require(ok, f"config key '{key}' must be a finite number, got {w!r}")
         require(0 < self.cup_fail_tilt_deg <= 180,
                 f"config key 'cup_fail_tilt_deg' must be in (0, 180], got {self.cup_fail_tilt_deg}")
 

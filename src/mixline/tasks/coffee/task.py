@@ -1,7 +1,7 @@
 """The bimanual coffee task on a batched backend: resets, action mapping, observation,
 success predicates and failure terminations.
 
-Success predicates: see `success.py`. Stage rewards are not in yet: reward is 0.
+Success predicates: see `success.py`; reward terms: see `rewards.py`.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from mixline.sim import scene
 from mixline.sim.index import SceneIndex
 from mixline.tasks.base import StepResult, Task
 from mixline.tasks.coffee.config import CoffeeConfig
-from mixline.tasks.coffee import success
+from mixline.tasks.coffee import rewards, success
 from mixline.tasks.coffee.observation import OBS_DIM, coffee_observation
 from mixline.tasks.coffee.state import CoffeeState, StateReader
 
@@ -161,10 +161,16 @@ class CoffeeTask(Task):
             now = torch.where(stage == 1, extras["insert_now"], now)
         held_long = prog.hold(now & (stage < 2), c.success_hold_steps)
         done = held_long
+        # Reward context (before stage_reached advances: this step pays for the stage worked on).
+        ctx = {"fall": fails["dropped"] | fails["cup_tipped"] | fails["ejected"]}
         if 2 in need:
             stirring = extras["insert_now"] & (st.spoon_cup_force < c.stir_max_force) & (stage == 2)
+            kept, swept = stirring & prog.was_stirring, prog.stir_angle.abs()
             extras["stir_turns"] = prog.stir(st, stirring)
+            ctx["stir_delta"] = torch.where(kept, prog.stir_angle.abs() - swept, 0.0)
             done = torch.where(stage == 2, extras["stir_turns"] >= c.stir_turns, held_long)
+        reward_stage = torch.where(prog.stage_reached >= 3, 3, stage) if full else stage
+        terms = rewards.stage_rewards(st, c, reward_stage, ctx, stages=sorted(need), offset=full)
         if full:
             done &= prog.stage_reached < 3
             prog.streak = torch.where(done, 0, prog.streak)  # the next stage starts counting afresh
@@ -174,7 +180,7 @@ class CoffeeTask(Task):
             prog.stage_reached = torch.where(done, stage + 1, prog.stage_reached)
             succeeded = prog.stage_reached > stage
         terminated = failure | (succeeded & c.terminate_on_success)
-        zeros = torch.zeros(n, dtype=torch.float32, device=self.device)
+        reward = torch.stack(list(terms.values())).sum(0).float()
         extras.update({"failure": failure, "stage_reached": prog.stage_reached.clone(),
                        **{f"failure/{k}": v for k, v in fails.items()}})
-        return StepResult(reward=zeros, terminated=terminated, success=succeeded, extras=extras)
+        return StepResult(reward=reward, terminated=terminated, success=succeeded, terms=terms, extras=extras)

@@ -1,0 +1,302 @@
+"""Reward and penalty terms of the coffee stages, Isaac-Lab style.
+
+Every term is a small pure function `term(st, cfg, ctx) -> (N,)` of a `CoffeeState`, returning an
+*unweighted* value (per-arm terms are summed over both arms); its weight is the config key
+`w_<name>`. Penalties return non-negative magnitudes and carry negative weights. `ctx` holds what is
+not physics state: "fall" (N,) bool (the task's failure flags) and "stir_delta" (N,) (the change of
+|swept angle| this step, rad; 0 when not stirring) from `Progress.stir`. Table of terms:
+docs/tasks.md.
+
+`stage_rewards` picks each env's terms by the stage it works on; in the full task it adds a stage
+offset so that any state of a later stage pays more per step than any state of an earlier one.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+
+from mixline.control.grasp import grasp_frame
+from mixline.sim import scene
+from mixline.sim.franka import FINGER_MAX
+from mixline.tasks.coffee import success
+from mixline.tasks.coffee.state import CoffeeState
+
+AROUND_MARGIN = 0.002  # pads may sit this far inside the object's surface (contact penetration)
+PAD_HALF_X, PAD_HALF_Z = 0.009, 0.012  # pad face half-size across and along the approach (franka.py)
+NEAR = 0.02  # the finger term's full scale applies within this TCP-to-grasp-site distance
+FAR_SCALE = 0.1  # ... and a tenth of it outside (the reference jumps ×100; see docs/tasks.md)
+STIR_SPEED_CLIP = 0.3  # m/s: tangential tip speed counted by stir_progress
+CUP_SPEED_CLIP = 1.0  # m/s
+FORCE_EXCESS_CLIP = 5.0  # multiples of stir_max_force
+
+_GRASP_ROT = {o: torch.tensor(grasp_frame(o), dtype=torch.float64) for o in ("spoon", "cup")}
+_CUP_BASE = torch.tensor(scene.CUP_BASE, dtype=torch.float64)
+
+
+def _once(st: CoffeeState, key: str, fn):
+    """`fn(st)` computed once per state: several terms share the pad geometry."""
+    cache = st.__dict__.setdefault("_reward_cache", {})
+    if key not in cache:
+        cache[key] = fn(st)
+    return cache[key]
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+
+
+# -- stage 1: grasp and lift -------------------------------------------------------------------
+def distance(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
+    """(1/(1+d²))², doubled inside 6 cm, doubled again inside 2 cm for the spoon (reference)."""
+    d = (st.grip_pos - st.grasp_pos).norm(dim=-1)  # (N, 2): arm i to object i
+    r = (1.0 / (1.0 + d**2)) ** 2
+    r = torch.where(d < 0.06, 2 * r, r)
+    r[:, 0] = torch.where(d[:, 0] < 0.02, 2 * r[:, 0], r[:, 0])
+    return r.sum(1)
+
+
+def target_grip_rot(st: CoffeeState) -> torch.Tensor:
+    """(N, 2, 3, 3) TCP frame each arm should grasp with: `grasp_frame` carried along with the object.
+
+    Spoon: spoon frame @ grasp_frame("spoon") (the spoon's rest frame is the world frame). Cup: it is
+    symmetric about its axis, so the frame is grasp_frame("cup") carried by the basis (h, up×h, up),
+    h = horizontal (⟂ cup axis) direction from the cup arm's base to the cup, which is world x at
+    rest. Equal to grasp_frame exactly for the objects at rest."""
+    rot = st.obj_rot
+    g = {k: v.to(rot.device, rot.dtype) for k, v in _GRASP_ROT.items()}
+    up = st.cup_up
+    h = st.obj_pos[:, 1] - _CUP_BASE.to(up.device, up.dtype)
+    h = _unit(h - (h * up).sum(-1, keepdim=True) * up)
+    basis = torch.stack([h, torch.cross(up, h, dim=-1), up], dim=-1)
+    return torch.stack([rot[:, 0] @ g["spoon"], basis @ g["cup"]], dim=1)
+
+
+def rotation(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
+    """0.5·(sgn(a)a² + sgn(b)b²), a = TCP z · target z (approach), b = TCP y · target y (finger
+    axis): 1 exactly in the grasp frame of control/grasp.py, per arm."""
+    tgt, cur = target_grip_rot(st), st.grip_rot
+    a = (cur[..., 2] * tgt[..., 2]).sum(-1)
+    b = (cur[..., 1] * tgt[..., 1]).sum(-1)
+    return (0.5 * (a.sign() * a**2 + b.sign() * b**2)).sum(1)
+
+
+def _pads_in_object(st: CoffeeState):
+    """Pads of each arm in its object's grasp frame, as (N, 2 arms, 2 pads, 3) coordinates
+    (closing axis, across, along), with each object's half-extents (2, 3) along the same axes.
+
+    Spoon: its body frame (y = handle width = closing axis, x = length, z = thickness). Cup: a
+    cylinder, so the closing axis is the TCP finger axis made horizontal (⟂ cup axis), `across` the
+    horizontal perpendicular, `along` the cup axis measured from mid-height."""
+    rot, pos, pads = st.obj_rot, st.obj_pos, st.pad_pos
+    sp = (pads[:, 0] - pos[:, 0, None]) @ rot[:, 0]  # (N, 2, 3) in the spoon frame (x, y, z)
+    spoon = sp[..., [1, 0, 2]]
+    up = st.cup_up
+    u = st.grip_rot[:, 1, :, 1]
+    u = _unit(u - (u * up).sum(-1, keepdim=True) * up)
+    axes = torch.stack([u, torch.cross(up, u, dim=-1), up], dim=-1)  # (N, 3, 3) columns
+    mid = pos[:, 1] + 0.5 * scene.CUP_HEIGHT * up
+    cup = (pads[:, 1] - mid[:, None]) @ axes
+    hx, hy, hz = scene.SPOON_HANDLE_HALF
+    half = torch.tensor([[hy, hx + PAD_HALF_X, hz + PAD_HALF_Z],
+                         [scene.CUP_OUTER_R, scene.CUP_OUTER_R, 0.5 * scene.CUP_HEIGHT]],
+                        dtype=pads.dtype, device=pads.device)
+    return torch.stack([spoon, cup], dim=1), half
+
+
+def _straddle(c: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+    """Left and right pad coordinates `c` (..., 2) on opposite sides of ±(half - margin)."""
+    h = half - AROUND_MARGIN
+    l, r = c[..., 0], c[..., 1]
+    return ((l > h) & (r < -h)) | ((l < -h) & (r > h))
+
+
+def around(st: CoffeeState) -> torch.Tensor:
+    """(N, 2) per arm: +0.5 for the pads on opposite sides of the object along the closing axis,
+    +0.5 for each other axis along which both pads overlap the object; 1.5 = ready to close.
+    Public: the 'auto' gripper mode closes the fingers on it."""
+    return _once(st, "around", _around)
+
+
+def _around(st: CoffeeState) -> torch.Tensor:
+    c, half = _once(st, "pads", _pads_in_object)
+    side = _straddle(c[..., 0], half[:, 0])
+    over = (c[..., 1:].abs() < half[:, None, 1:]).all(2)  # (N, 2 arms, 2 axes): both pads
+    return 0.5 * (side.double() + over.double().sum(-1))
+
+
+def around_term(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
+    return around(st).sum(1)
+
+
+def finger(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
+    """Per arm, with the pads fully around the object: how far the fingers have closed from wide
+    open (0) onto the object's surface (1); a tenth of that beyond 2 cm from the grasp site."""
+    c, half = _once(st, "pads", _pads_in_object)
+    gap = (c[..., 0, 0] - c[..., 1, 0]).abs()
+    closed = ((2 * FINGER_MAX - gap) / (2 * FINGER_MAX - 2 * half[:, 0])).clamp(0, 1)
+    near = (st.grip_pos - st.grasp_pos).norm(dim=-1) < NEAR
+    scale = torch.where(near, 1.0, FAR_SCALE)
+    return (closed * scale * (around(st) >= 1.5)).sum(1)
+
+
+def lift(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """Per object, held by both fingers: height above rest as a fraction of lift_height, up to 1."""
+    return (st.held * (st.obj_height / cfg.lift_height).clamp(0, 1)).sum(1)
+
+
+# -- stages 2 and 3: insert, stir ----------------------------------------------------------------
+def held(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
+    """Objects held by both fingers of their gripper (0..2): keeps the arms from letting go."""
+    return st.held.double().sum(1)
+
+
+def _radial(st: CoffeeState) -> torch.Tensor:
+    return st.tip_local[:, :2].norm(dim=1)
+
+
+def insert_xy(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
+    """1/(1+(ρ/R)²): ρ = horizontal distance of the spoon tip from the cup axis, R the inner radius
+    (scaled to the cup: a kernel in metres would be flat over the whole workspace)."""
+    return 1.0 / (1.0 + (_radial(st) / scene.CUP_INNER_R) ** 2)
+
+
+def insert_align(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
+    """cos of the angle between the spoon's long axis (toward the tip) and the cup's down axis."""
+    return (st.spoon_axis * -st.cup_up).sum(-1).clamp(0, 1)
+
+
+def insert_depth(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """Depth of the tip below the rim as a fraction of insert_target_depth, while radially inside
+    the inner wall and above the cup's floor (not under the cup)."""
+    p = st.tip_local
+    inside = (_radial(st) < scene.CUP_INNER_R) & (p[:, 2] > 2 * scene.CUP_BOTTOM_HALF)
+    return inside * ((scene.CUP_HEIGHT - p[:, 2]) / cfg.insert_target_depth).clamp(0, 1)
+
+
+def cup_upright(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
+    """cos of the cup's tilt (clipped at 0)."""
+    return st.cup_up[:, 2].clamp(0, 1)
+
+
+def stir_inside(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """The insert condition (tip inside, both held, cup upright): where stirring counts."""
+    return success.inserted(st, cfg.insert_depth, cfg.upright_deg).double()
+
+
+def stir_progress(st: CoffeeState, cfg, ctx) -> torch.Tensor:
+    """Tangential tip speed about the cup axis (m/s), signed by stir progress: ρ·Δ|swept angle|/dt.
+    Moving on in the direction already swept pays; turning back costs the same, so back-and-forth
+    nets zero (as the stir success counter). Scaled by ρ so that angle jitter near the axis is ~0."""
+    delta = ctx.get("stir_delta") if ctx else None
+    if delta is None:
+        return torch.zeros(st.tip_local.shape[0], dtype=st.tip_local.dtype, device=st.tip_local.device)
+    return (_radial(st) * delta / cfg.control_dt).clamp(-STIR_SPEED_CLIP, STIR_SPEED_CLIP)
+
+
+def stir_force(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """Spoon-cup contact force above stir_max_force, in multiples of it (clipped at 5)."""
+    return ((st.spoon_cup_force - cfg.stir_max_force).clamp_min(0) / cfg.stir_max_force).clamp(
+        max=FORCE_EXCESS_CLIP)
+
+
+def cup_still(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
+    """Cup linear speed (m/s, clipped at 1)."""
+    return st.obj_lin_vel[:, 1].norm(dim=-1).clamp(max=CUP_SPEED_CLIP)
+
+
+# -- penalties of every stage ------------------------------------------------------------------
+def action(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
+    """Σa² over all 18 actions."""
+    return (st.actions.double() ** 2).sum(1)
+
+
+def collision(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """Number of arm contacts (arm-table/shelves, arm-other object, arm-arm) above collision_force."""
+    f = torch.cat([st.arm_table_force, st.arm_other_object_force, st.arm_arm_force[:, None]], 1)
+    return (f > cfg.collision_force).double().sum(1)
+
+
+def fall(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """An object lost: the task's failure flags in ctx["fall"], else an object fall_margin below rest."""
+    f = ctx.get("fall") if ctx else None
+    if f is None:
+        f = (st.obj_height < -cfg.fall_margin).any(1)
+    return f.double()
+
+
+def cup_tilt(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """Cup tilt beyond upright_deg, rad."""
+    tilt = torch.acos(st.cup_up[:, 2].clamp(-1, 1))
+    return (tilt - math.radians(cfg.upright_deg)).clamp_min(0)
+
+
+class Term(NamedTuple):
+    fn: Callable
+    lo: float  # range of the unweighted value: bounds the stage offsets
+    hi: float
+
+
+TERMS: dict[str, Term] = {
+    "distance": Term(distance, 0, 6), "rotation": Term(rotation, -2, 2), "around": Term(around_term, 0, 3),
+    "finger": Term(finger, 0, 2), "lift": Term(lift, 0, 2),
+    "held": Term(held, 0, 2), "insert_xy": Term(insert_xy, 0, 1), "insert_align": Term(insert_align, 0, 1),
+    "insert_depth": Term(insert_depth, 0, 1), "cup_upright": Term(cup_upright, 0, 1),
+    "stir_inside": Term(stir_inside, 0, 1), "stir_progress": Term(stir_progress, -STIR_SPEED_CLIP, STIR_SPEED_CLIP),
+    "stir_force": Term(stir_force, 0, FORCE_EXCESS_CLIP), "cup_still": Term(cup_still, 0, CUP_SPEED_CLIP),
+    "action": Term(action, 0, 18), "collision": Term(collision, 0, 5), "fall": Term(fall, 0, 1),
+    "cup_tilt": Term(cup_tilt, 0, math.pi),
+}
+STAGE_TERMS = (
+    ("distance", "rotation", "around", "finger", "lift"),
+    ("held", "insert_xy", "insert_align", "insert_depth", "cup_upright"),
+    ("held", "stir_inside", "stir_progress", "stir_force", "cup_still", "cup_upright"),
+)
+COMMON_TERMS = ("action", "collision", "fall", "cup_tilt")
+
+
+def weight(cfg, name: str) -> float:
+    return getattr(cfg, f"w_{name}")
+
+
+def _bounds(cfg, names) -> tuple[float, float]:
+    """Least and greatest weighted sum of the terms `names` over their ranges."""
+    lo = hi = 0.0
+    for n in names:
+        t, w = TERMS[n], weight(cfg, n)
+        lo, hi = lo + min(w * t.lo, w * t.hi), hi + max(w * t.lo, w * t.hi)
+    return lo, hi
+
+
+def stage_offsets(cfg) -> list[float]:
+    """Per-step offset of stages 0..3 (3 = all done) in the full task: each stage starts where the
+    previous one's best ends, plus stage_bonus, so the worst state of stage k+1 out-pays the best of
+    stage k (penalties common to all stages excluded: they are equal on both sides)."""
+    bounds = [_bounds(cfg, names) for names in STAGE_TERMS] + [(0.0, 0.0)]
+    off = [0.0]
+    for k in range(3):
+        off.append(off[k] + bounds[k][1] - bounds[k + 1][0] + cfg.stage_bonus)
+    return off
+
+
+def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = None,
+                  stages=(0, 1, 2), offset: bool = False) -> dict[str, torch.Tensor]:
+    """Weighted terms (N,) float64 of the stage each env works on (`stage` (N,) long, 0..2, 3 = done), zero
+    elsewhere, plus the common penalties; with `offset`, the "stage_offset" term of the full task.
+    `stages`: the stages whose terms are computed (a stage task needs only its own)."""
+    ctx = ctx or {}
+    out: dict[str, torch.Tensor] = {}
+    for k in stages:
+        mask = stage == k if len(stages) > 1 else None  # a stage task works on one stage only
+        for name in STAGE_TERMS[k]:
+            v = weight(cfg, name) * TERMS[name].fn(st, cfg, ctx)
+            v = v * mask if mask is not None else v
+            out[name] = out[name] + v if name in out else v
+    for name in COMMON_TERMS:
+        out[name] = weight(cfg, name) * TERMS[name].fn(st, cfg, ctx)
+    if offset:
+        off = torch.tensor(stage_offsets(cfg), dtype=torch.float64, device=stage.device)
+        out["stage_offset"] = off[stage.clamp(0, 3)]
+    return out

@@ -1,0 +1,317 @@
+"""Reward terms on constructed states: each moves the right way, the rotation term peaks in the
+grasp frame of control/grasp.py, `around` reads 1.5 only with the pads straddling the object, the
+full task's stage offsets order the stages, and the env reports the terms it sums."""
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import mixline
+from mixline.config import ConfigError
+from mixline.control.grasp import grasp_frame, grasp_waypoints
+from mixline.sim import scene
+from mixline.tasks.coffee import rewards as R
+from mixline.tasks.coffee import success
+
+H, RIN = scene.CUP_HEIGHT, scene.CUP_INNER_R
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = mixline.make_env("coffee/grasp_lift", 1, seed=0, joint_noise=0.0)
+    e.reset()
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def st(env):
+    return env.task.state()
+
+
+@pytest.fixture(scope="module")
+def cfg(env):
+    return env.task.cfg
+
+
+def f(x):
+    return float(x[0])
+
+
+def increasing(vals):
+    return all(a < b for a, b in itertools.pairwise(vals))
+
+
+def rot_x(deg):
+    a = math.radians(deg)
+    return torch.tensor([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]],
+                        dtype=torch.float64)
+
+
+def at_grasp(st, spoon_gap=0.0059, cup_gap=0.0321):
+    """TCPs at the grasp sites in the grasp frames, pads `gap` either side along the finger axis."""
+    rot = torch.stack([torch.tensor(grasp_frame(o)) for o in ("spoon", "cup")])[None]
+    pos = st.grasp_pos.clone()
+    y = rot[..., 1]  # (1, 2, 3)
+    gaps = torch.tensor([spoon_gap, cup_gap], dtype=torch.float64).view(1, 2, 1)
+    pads = torch.stack([pos + gaps * y, pos - gaps * y], dim=2)
+    return st.replace(grip_pos=pos, grip_rot=rot, pad_pos=pads)
+
+
+def with_tip(st, local):
+    rot, pos = st.obj_rot[:, 1], st.obj_pos[:, 1]
+    return st.replace(spoon_tip=pos + (rot @ torch.tensor(local, dtype=rot.dtype).view(1, 3, 1)).squeeze(-1))
+
+
+# -- stage 1 ----------------------------------------------------------------------------------
+def test_distance_grows_as_the_tcp_approaches(st):
+    grasp = st.grasp_pos
+    vals = []
+    for d in (0.3, 0.1, 0.05, 0.03, 0.01, 0.0):
+        g = grasp.clone()
+        g[..., 2] += d
+        vals.append(f(R.distance(st.replace(grip_pos=g))))
+    assert increasing(vals)
+    assert vals[-1] == pytest.approx(4 + 2)  # spoon doubled twice, cup once
+
+
+def test_rotation_is_maximal_in_the_grasp_frame(st):
+    # The resting objects' target frames are exactly grasp_frame.
+    tgt = R.target_grip_rot(st)[0]
+    for k, o in enumerate(("spoon", "cup")):
+        assert torch.allclose(tgt[k], torch.tensor(grasp_frame(o)), atol=1e-3)
+    g = at_grasp(st)
+    best = f(R.rotation(g))
+    assert best == pytest.approx(2.0, abs=1e-3)
+    for arm in (0, 1):
+        for deg in (10, 45, 90):
+            rot = g.grip_rot.clone()
+            rot[:, arm] = rot[:, arm] @ rot_x(deg)  # roll about the TCP x
+            assert f(R.rotation(g.replace(grip_rot=rot))) < best - 1e-3
+
+
+def test_cup_rotation_target_follows_the_cup_axis_not_its_spin(st):
+    # The cup spun about its own axis: same target; tilted: the target tilts with it.
+    rot = st.obj_rot.clone()
+    c, s = math.cos(1.0), math.sin(1.0)
+    rot[:, 1] = torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=torch.float64)
+    assert torch.allclose(R.target_grip_rot(st.replace(obj_rot=rot))[0, 1], torch.tensor(grasp_frame("cup")),
+                          atol=1e-3)
+    rot[:, 1] = rot_x(20)
+    tgt = R.target_grip_rot(st.replace(obj_rot=rot))[0, 1]
+    assert float(tgt[:, 2] @ rot[0, 1][:, 2]) == pytest.approx(-math.sin(math.radians(60)), abs=1e-6)
+
+
+def test_around_is_1p5_only_with_pads_on_opposite_sides(st):
+    g = at_grasp(st)
+    assert R.around(g)[0].tolist() == [1.5, 1.5]
+    assert R.around(at_grasp(st, 0.04, 0.04))[0].tolist() == [1.5, 1.5]  # open, straddling
+    for arm in (0, 1):
+        pads = g.pad_pos.clone()
+        pads[:, arm, 1] = pads[:, arm, 0]  # both pads on the left side
+        a = R.around(g.replace(pad_pos=pads))[0]
+        assert a[arm] == 1.0 and a[1 - arm] == 1.5
+        up = g.pad_pos.clone()
+        up[:, arm, :, 2] += 0.05  # both pads 5 cm higher: above the spoon handle / the cup's rim
+        assert R.around(g.replace(pad_pos=up))[0, arm] == 1.0
+    assert f(R.around_term(g)) == 3.0
+
+
+def test_finger_grows_as_the_pads_close_and_needs_around(st):
+    spoon = [f(R.finger(at_grasp(st, s, 0.04))) for s in (0.04, 0.03, 0.02, 0.01, 0.0059)]
+    cup = [f(R.finger(at_grasp(st, 0.04, s))) for s in (0.04, 0.037, 0.034, 0.0321)]
+    for vals in (spoon, cup):
+        assert vals[0] == pytest.approx(0, abs=1e-9) and increasing(vals)
+        assert vals[-1] == pytest.approx(1.0, abs=0.02)
+    g = at_grasp(st, 0.0059, 0.0321)
+    far = g.grasp_pos.clone()
+    far[..., 0] += 0.03  # object 3 cm away along x (pads still around the spoon handle)
+    assert f(R.finger(g.replace(grasp_pos=far))) < 0.5 * f(R.finger(g))
+    pads = g.pad_pos.clone()
+    pads[:, 0, 1] = pads[:, 0, 0]
+    assert f(R.finger(g.replace(pad_pos=pads))) == pytest.approx(cup[-1])  # spoon arm's share: 0
+
+
+def test_lift_grows_with_height_only_when_held(st, cfg):
+    held = torch.ones(1, 2, 2, dtype=torch.bool)
+    vals = [f(R.lift(st.replace(finger_contact=held, obj_height=torch.tensor([[h, h]])), cfg))
+            for h in (-0.01, 0.0, 0.03, 0.06, 0.1)]
+    assert vals[0] == vals[1] == 0 and increasing(vals[1:])
+    assert vals[-1] == pytest.approx(2.0)
+    loose = held.clone()
+    loose[:, :, 1] = False
+    assert f(R.lift(st.replace(finger_contact=loose, obj_height=torch.tensor([[0.1, 0.1]])), cfg)) == 0
+
+
+def test_action_penalty_grows_with_action(st):
+    vals = [f(R.action(st.replace(actions=torch.full((1, 18), a)))) for a in (0.0, 0.3, -0.6, 1.0)]
+    assert vals == pytest.approx([0, 18 * 0.09, 18 * 0.36, 18])
+
+
+def test_real_grasp_scores_full_marks():
+    """Drive both arms through the IK grasp of control/grasp.py and close: the terms agree."""
+    env = mixline.make_env("coffee/grasp_lift", 1, seed=0, joint_noise=0.0)
+    env.reset()
+    task = env.task
+    home = task.targets.clone()
+    goal = home.clone()
+    grasp = task.state().grasp_pos[0].numpy()
+    for arm, obj in enumerate(("spoon", "cup")):
+        goal[0, 9 * arm: 9 * arm + 7] = torch.tensor(grasp_waypoints(obj, grasp[arm])[1])
+    zero = torch.zeros(1, 18)
+    for k in range(90):  # approach (interpolated targets), settle, close
+        task.targets = home + (goal - home) * min(1.0, (k + 1) / 40)
+        if k >= 60:
+            task.targets[0, [7, 8, 16, 17]] = 0.0
+        env.step(zero)
+    st = task.state()
+    assert R.around(st)[0].tolist() == [1.5, 1.5]
+    assert bool(st.held.all())
+    assert f(R.finger(st)) > 1.9 and f(R.rotation(st)) > 1.99 and f(R.distance(st)) > 5.9
+    env.close()
+
+
+# -- stages 2 and 3 -----------------------------------------------------------------------------
+def test_insert_terms_grow_over_and_into_the_cup(st, cfg):
+    xy = [f(R.insert_xy(with_tip(st, (r, 0.0, H + 0.02)))) for r in (0.2, 0.08, 0.03, 0.01, 0.0)]
+    assert increasing(xy) and xy[-1] == 1.0
+    depth = [f(R.insert_depth(with_tip(st, (0.005, 0.0, z)), cfg)) for z in (H + 0.02, H - 0.01, H - 0.03, H - 0.05)]
+    assert depth[0] == 0 and depth[1] < depth[2] < depth[3] == 1.0
+    assert f(R.insert_depth(with_tip(st, (0.05, 0.0, H - 0.03)), cfg)) == 0  # beside the cup
+    assert f(R.insert_depth(with_tip(st, (0.0, 0.0, -0.02)), cfg)) == 0  # under it
+    rot = st.obj_rot.clone()
+    down = torch.tensor([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], dtype=torch.float64)  # spoon x -> world -z
+    vals = []
+    for deg in (90, 45, 20, 0):
+        rot[:, 0] = down @ torch.tensor([[math.cos(math.radians(deg)), 0, -math.sin(math.radians(deg))],
+                                         [0, 1, 0], [math.sin(math.radians(deg)), 0, math.cos(math.radians(deg))]],
+                                        dtype=torch.float64)
+        vals.append(f(R.insert_align(st.replace(obj_rot=rot))))
+    assert vals[0] == pytest.approx(0, abs=1e-9) and increasing(vals)
+    assert vals[-1] == pytest.approx(1.0)
+    assert f(R.cup_upright(st)) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_held_counts_objects_in_both_fingers(st):
+    c = torch.ones(1, 2, 2, dtype=torch.bool)
+    assert f(R.held(st.replace(finger_contact=c))) == 2
+    c[:, 1, 0] = False
+    assert f(R.held(st.replace(finger_contact=c))) == 1
+
+
+def stir_sweep(st, cfg, angles, radius=0.015):
+    held = st.replace(finger_contact=torch.ones(1, 2, 2, dtype=torch.bool))
+    prog, out = success.Progress(1, "cpu"), []
+    for a in angles:
+        s = with_tip(held, (radius * math.cos(a), radius * math.sin(a), 0.04))
+        stirring = success.inserted(s, cfg.insert_depth, cfg.upright_deg)
+        kept, swept = stirring & prog.was_stirring, prog.stir_angle.abs()
+        prog.stir(s, stirring)
+        ctx = {"stir_delta": torch.where(kept, prog.stir_angle.abs() - swept, 0.0)}
+        out.append(f(R.stir_progress(s, cfg, ctx)))
+        assert f(R.stir_inside(s, cfg)) == 1.0
+    return out
+
+
+def test_stir_progress_pays_either_direction_but_not_back_and_forth(st, cfg):
+    step = 2 * math.pi / 60
+    fwd = stir_sweep(st, cfg, [k * step for k in range(20)])
+    back = stir_sweep(st, cfg, [-k * step for k in range(20)])
+    assert fwd[0] == 0 and min(fwd[1:]) > 0 and fwd[1:] == pytest.approx(back[1:])
+    assert fwd[1] == pytest.approx(0.015 * step / cfg.control_dt)  # tangential speed, m/s
+    wobble = stir_sweep(st, cfg, [0, step, 2 * step, step, 0])
+    assert sum(wobble) == pytest.approx(0, abs=1e-9) and wobble[3] < 0
+    assert f(R.stir_progress(st, cfg, {})) == 0
+
+
+def test_stir_force_and_cup_still_penalties(st, cfg):
+    force = [f(R.stir_force(st.replace(spoon_cup_force=torch.tensor([x])), cfg)) for x in (0, 4.9, 7.5, 20, 1e4)]
+    assert force[:2] == [0, 0] and force[2] == pytest.approx(0.5) and force[3] > force[2] and force[4] == 5.0
+    vel = st.obj_lin_vel.clone()
+    speeds = []
+    for v in (0.0, 0.05, 0.2):
+        vel[:, 1] = torch.tensor([v, 0, 0])
+        speeds.append(f(R.cup_still(st.replace(obj_lin_vel=vel))))
+    assert speeds == pytest.approx([0, 0.05, 0.2])
+
+
+# -- penalties of every stage -------------------------------------------------------------------
+def test_collision_only_above_threshold(st, cfg):
+    assert f(R.collision(st, cfg)) == 0
+    for field, value in (("arm_table_force", torch.tensor([[49.0, 10.0]])),
+                         ("arm_other_object_force", torch.tensor([[0.0, 49.0]])), ("arm_arm_force", torch.tensor([49.]))):
+        assert f(R.collision(st.replace(**{field: value}), cfg)) == 0
+    hard = st.replace(arm_table_force=torch.tensor([[51.0, 0.0]]), arm_other_object_force=torch.tensor([[0.0, 80.0]]),
+                      arm_arm_force=torch.tensor([600.0]))
+    assert f(R.collision(hard, cfg)) == 3
+
+
+def test_fall_and_cup_tilt(st, cfg):
+    assert f(R.fall(st, cfg)) == 0 and f(R.fall(st, cfg, {"fall": torch.tensor([True])})) == 1
+    assert f(R.fall(st.replace(obj_height=torch.tensor([[-0.06, 0.0]])), cfg)) == 1
+    tilts = []
+    for deg in (0, 15, 30, 50):
+        rot = st.obj_rot.clone()
+        rot[:, 1] = rot_x(deg)
+        tilts.append(f(R.cup_tilt(st.replace(obj_rot=rot), cfg)))
+    assert tilts[0] == tilts[1] == 0 and tilts[2] == pytest.approx(math.radians(10)) and tilts[3] > tilts[2]
+
+
+# -- composition --------------------------------------------------------------------------------
+def test_full_task_stage_offsets_order_the_stages(st, cfg):
+    off = R.stage_offsets(cfg)
+    bounds = [R._bounds(cfg, names) for names in R.STAGE_TERMS] + [(0.0, 0.0)]
+    for k in range(3):  # worst of stage k+1 beats best of stage k
+        assert off[k + 1] + bounds[k + 1][0] >= off[k] + bounds[k][1] + cfg.stage_bonus - 1e-9
+    # On constructed states: the same physics state pays strictly more in a later stage.
+    for s in (st, at_grasp(st), with_tip(at_grasp(st), (0.0, 0.0, 0.05))):
+        totals = []
+        for k in range(4):
+            terms = R.stage_rewards(s, cfg, torch.tensor([k]), {"stir_delta": torch.tensor([0.01])}, offset=True)
+            assert float(terms["stage_offset"][0]) == pytest.approx(off[k])
+            totals.append(f(torch.stack(list(terms.values())).sum(0)))
+        assert increasing(totals), totals
+
+
+def test_term_values_stay_in_their_declared_ranges(st, cfg):
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        s = st.replace(grip_pos=st.grasp_pos + 0.05 * torch.randn(1, 2, 3, generator=gen, dtype=torch.float64),
+                       actions=2 * torch.rand(1, 18, generator=gen) - 1,
+                       spoon_tip=st.obj_pos[:, 1] + 0.06 * torch.rand(1, 3, generator=gen, dtype=torch.float64))
+        ctx = {"stir_delta": torch.randn(1, generator=gen, dtype=torch.float64)}
+        for name, t in R.TERMS.items():
+            v = f(t.fn(s, cfg, ctx))
+            assert t.lo - 1e-9 <= v <= t.hi + 1e-9, name
+
+
+@pytest.mark.parametrize("name", ["coffee/grasp_lift", "coffee/insert", "coffee/stir", "coffee/full"])
+def test_env_reward_is_the_sum_of_the_reported_terms(name):
+    env = mixline.make_env(name, 2, seed=0)
+    env.reset()
+    stage = {"coffee/grasp_lift": 0, "coffee/insert": 1, "coffee/stir": 2, "coffee/full": 0}[name]
+    for _ in range(3):
+        _, reward, *_, info = env.step(torch.rand(2, 18, generator=env.generator) * 2 - 1)
+    terms = info["reward_terms"]
+    expect = set(R.STAGE_TERMS[stage] + R.COMMON_TERMS)
+    if name == "coffee/full":
+        expect = {n for names in R.STAGE_TERMS for n in names} | set(R.COMMON_TERMS) | {"stage_offset"}
+    assert set(terms) == expect
+    assert torch.allclose(reward, torch.stack(list(terms.values())).sum(0).float())
+    assert reward.dtype == torch.float32 and float(terms["action"].max()) < 0
+    env.close()
+
+
+def test_weights_are_config_keys_of_any_sign():
+    env = mixline.make_env("coffee/grasp_lift", 1, seed=0, w_distance=-1.0, w_action=0)
+    env.reset()
+    _, _, _, _, info = env.step(torch.zeros(1, 18))
+    assert float(info["reward_terms"]["distance"][0]) < 0 and float(info["reward_terms"]["action"][0]) == 0
+    env.close()
+    with pytest.raises(ConfigError):
+        mixline.make_env("coffee/grasp_lift", 1, w_lift=float("nan"))
+    with pytest.raises(ConfigError):
+        mixline.make_env("coffee/grasp_lift", 1, w_lift="heavy")
+    assert np.isfinite(R.stage_offsets(env.task.cfg)).all()
