@@ -158,3 +158,16 @@ def test_full_task_advances_through_the_stages_in_order(monkeypatch):
     assert run(1, turns=0.5) == (2, False)
     assert run(1, turns=1.0) == (3, True)
     env.close()
+
+
+def test_auto_gripper_closes_only_around_the_object():
+    env = make(gripper="auto")
+    close_cmd = torch.zeros(1, 18)
+    close_cmd[0, [7, 8, 16, 17]] = -1.0  # the policy asks to close: ignored in auto mode
+    for _ in range(10):
+        env.step(close_cmd)
+    assert torch.allclose(env.task.targets[0, [7, 8, 16, 17]], torch.full((4,), 0.04, dtype=torch.float64))
+    log = drive(env, ["spoon", "cup"], close=False)  # the script never closes: auto mode does
+    assert any(x[1] for x in log), "auto gripper grasps and the lift succeeds"
+    assert float(env.task.targets[0, 7]) == 0.0 and float(env.task.targets[0, 16]) == 0.0
+    env.close()

@@ -23,6 +23,9 @@ class CoffeeConfig:
     joint_noise: float = 0.05  # uniform reset noise on the default arm pose, rad
     obs_clip: float = 5.0
     num_threads: int = 0  # physics threads; 0 = all cores available to the process
+    # "learned": the policy's finger actions drive the fingers; "auto": as in the reference, the
+    # fingers close when the around test holds (pads on both sides of the object), else open.
+    gripper: Literal["learned", "auto"] = "learned"
     state_bank: str = ""  # .npz of saved full physics states to reset from (instead of the home pose)
     # Stage-1 success: both objects held by both fingers of their gripper and lifted this high
     # above their rest height, for this many consecutive control steps.

@@ -13,6 +13,7 @@ import torch
 from mixline.config import ConfigError
 from mixline.data.state_bank import StateBank
 from mixline.sim import scene
+from mixline.sim.franka import FINGER_MAX
 from mixline.sim.index import SceneIndex
 from mixline.tasks.base import StepResult, Task
 from mixline.tasks.coffee.config import CoffeeConfig
@@ -49,6 +50,7 @@ class CoffeeTask(Task):
         q0[self.q_adr] = self.home_q
         self.default_qpos = q0
         self.targets = self.home_q.repeat(backend.num_envs, 1)
+        self.finger_cols = torch.tensor([7, 8, 16, 17], device=dev)
         self.revolute = torch.tensor(([1.0] * 7 + [0.0] * 2) * 2, dtype=torch.float64, device=dev)
         self.site = {name: k for name, k in i.sites.items()}
         self.obs_sites = torch.tensor([[self.site["spoon_grasp"], self.site["cup_grasp"]],
@@ -107,6 +109,10 @@ class CoffeeTask(Task):
         self.last_actions = actions
         self.targets = torch.clamp(self.targets + self.action_gain * actions.to(torch.float64),
                                    self.q_low, self.q_high)
+        if self.cfg.gripper == "auto":
+            ready = rewards.around(self.state()) >= 1.5  # (N, 2) per arm
+            width = torch.where(ready, 0.0, FINGER_MAX).to(self.targets.dtype)
+            self.targets[:, self.finger_cols] = width.repeat_interleave(2, dim=1)
         self.backend.ctrl[:] = self.targets
 
     # -- observation ------------------------------------------------------------------------
