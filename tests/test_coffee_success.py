@@ -82,7 +82,7 @@ def _edit_state(env, fn):
     env.set_physics_state([0], st)
 
 
-@pytest.mark.parametrize("failure", ["dropped", "cup_tipped", "ejected"])
+@pytest.mark.parametrize("failure", ["dropped", "cup_tipped", "ejected", "unsafe_pose"])
 def test_failures_terminate_and_are_named(failure):
     env = make()
     env.step(torch.zeros(1, 18))
@@ -96,8 +96,10 @@ def test_failures_terminate_and_are_named(failure):
             a = np.radians(75)  # tilted 75 degrees about x, standing a little above its shelf
             d.qpos[cup + 2] += 0.05
             d.qpos[cup + 3:cup + 7] = [np.cos(a / 2), np.sin(a / 2), 0, 0]
-        else:
+        elif failure == "ejected":
             d.qpos[cup + 2] = 1.5
+        else:  # cup arm's elbow nearly straight: the singular configuration
+            d.qpos[m.joint("cup_arm/joint4").qposadr[0]] = -0.08
 
     _edit_state(env, edit)
     _, _, term, trunc, info = env.step(torch.zeros(1, 18))

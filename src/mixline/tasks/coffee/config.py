@@ -42,6 +42,9 @@ class CoffeeConfig:
     fall_margin: float = 0.05  # an object this far below its rest height has been dropped
     cup_fail_tilt_deg: float = 60.0  # cup tipped over
     max_object_height: float = 1.0  # an object this high above the table has been ejected
+    # Unsafe arm pose: elbow (joint 4) within this of straight, its singular configuration, or a
+    # fingertip centre point below the table top.
+    elbow_singularity_margin: float = 0.05
     drop_grace_steps: int = 10  # insert/stir: an object out of its gripper this long has been dropped
     # Rewards (rewards.py; table in docs/tasks.md): reward = sum of w_<term> * term. Terms are
     # unweighted and penalties non-negative, so rewards carry positive and penalties negative

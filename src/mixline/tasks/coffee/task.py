@@ -51,6 +51,7 @@ class CoffeeTask(Task):
         self.default_qpos = q0
         self.targets = self.home_q.repeat(backend.num_envs, 1)
         self.finger_cols = torch.tensor([7, 8, 16, 17], device=dev)
+        self.elbow_cols = torch.tensor([3, 12], device=dev)  # joint 4 of each arm
         self.revolute = torch.tensor(([1.0] * 7 + [0.0] * 2) * 2, dtype=torch.float64, device=dev)
         self.site = {name: k for name, k in i.sites.items()}
         self.obs_sites = torch.tensor([[self.site["spoon_grasp"], self.site["cup_grasp"]],
@@ -141,11 +142,16 @@ class CoffeeTask(Task):
             "dropped": dropped,
             "cup_tipped": ~success.cup_upright(st, c.cup_fail_tilt_deg),
             "ejected": (h > c.max_object_height).any(1),
+            "unsafe_pose": self.unsafe_pose(st),
             # NaN/inf survive the sums; MuJoCo resets a diverging world itself (with a warning), so
             # its clock jumps back to 0.
             "physics_fault": (~torch.isfinite(b.qpos.sum(1) + b.qvel.sum(1))
                               | (b.time < self.time_seen + 0.5 * c.control_dt)),
         }
+
+    def unsafe_pose(self, st: CoffeeState) -> torch.Tensor:
+        elbow = st.q[:, self.elbow_cols] > self.q_high[self.elbow_cols] - self.cfg.elbow_singularity_margin
+        return elbow.any(1) | (st.grip_pos[..., 2] < 0.0).any(1)
 
     def evaluate(self) -> StepResult:
         n, c, prog = self.backend.num_envs, self.cfg, self.progress
