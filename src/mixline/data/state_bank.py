@@ -56,13 +56,12 @@ class StateBank:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         meta = json.dumps({"format": "mixline.state_bank/1", "signature": self.signature, "info": self.info})
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as f:
-                np.savez(f, states=self.states, targets=self.targets, meta=np.array(meta))
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f, states=self.states, targets=self.targets, meta=np.array(meta))
         return path
 
     @classmethod
-    def load(cls, path: str | Path, model: mujoco.MjModel | None = None) -> "StateBank":
+    def load(cls, path: str | Path, model: mujoco.MjModel | None = None) -> StateBank:
         """Reads a bank; with `model`, checks that its states belong to that model."""
         path = Path(path)
         if not path.is_file():

@@ -29,7 +29,7 @@ class CoffeeState:
     arm_table_force, arm_other_object_force (N, 2); arm_arm_force, spoon_cup_force (N,).
     """
 
-    def __init__(self, reader: "StateReader", actions: torch.Tensor):
+    def __init__(self, reader: StateReader, actions: torch.Tensor):
         self._r = reader
         self._b = reader.backend
         self.actions = actions
@@ -83,7 +83,7 @@ class CoffeeState:
     def spoon_axis(self) -> torch.Tensor:
         return self.obj_rot[:, 0, :, 0]
 
-    def replace(self, **fields) -> "CoffeeState":
+    def replace(self, **fields) -> CoffeeState:
         """A copy with some fields overridden (constructed test states); derived fields recompute."""
         new = CoffeeState(self._r, self.actions)
         new._overrides = {**getattr(self, "_overrides", {}), **fields}
@@ -97,7 +97,7 @@ class StateReader:
     def __init__(self, idx, backend, q_adr, qd_adr, q_low, q_high, rest_z):
         dev = backend.device
         s = idx.sites
-        t = lambda x: torch.tensor(x, device=dev)  # noqa: E731
+        t = lambda x: torch.tensor(x, device=dev)
         self.backend = backend
         self.q_adr, self.qd_adr, self.q_low, self.q_high, self.rest_z = q_adr, qd_adr, q_low, q_high, rest_z
         self.grip = t([s[f"{a}grip"] for a in ARM_PREFIX])
@@ -108,7 +108,7 @@ class StateReader:
         self.obj_z = self.obj_qpos[:, 2]
         # linear-velocity dofs of the two free joints (2, 3)
         self.obj_dof = torch.stack([idx.spoon_dof0, idx.cup_dof0]).to(dev)[:, None] + torch.arange(3, device=dev)
-        force = lambda name: idx.sensors[f"contact/{name}"].start  # noqa: E731
+        force = lambda name: idx.sensors[f"contact/{name}"].start
         self.finger_cols = t([[force(f"{a}{side}_{o}") for side in ("left", "right")]
                               for a, o in zip(ARM_PREFIX, OBJECTS)])  # (2, 2)
         self.arm_table_cols = t([force(f"{a}table") for a in ARM_PREFIX])

@@ -58,7 +58,7 @@ class Progress:
     """Per-env counters behind the success flags; `reset(ids)` at every episode start."""
 
     def __init__(self, n: int, device):
-        z = lambda dt=torch.long: torch.zeros(n, dtype=dt, device=device)  # noqa: E731
+        z = lambda dt=torch.long: torch.zeros(n, dtype=dt, device=device)
         self.streak = z()  # consecutive steps the current stage's condition held
         self.stage_reached = z()  # stages completed, in order (0..3)
         self.stir_angle = z(torch.float64)  # signed angle swept inside the cup, rad

@@ -5,8 +5,6 @@ Success predicates: see `success.py`; reward terms: see `rewards.py`.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
@@ -16,8 +14,8 @@ from mixline.sim import scene
 from mixline.sim.franka import FINGER_MAX
 from mixline.sim.index import SceneIndex
 from mixline.tasks.base import StepResult, Task
-from mixline.tasks.coffee.config import CoffeeConfig
 from mixline.tasks.coffee import rewards, success
+from mixline.tasks.coffee.config import CoffeeConfig
 from mixline.tasks.coffee.observation import OBS_DIM, coffee_observation
 from mixline.tasks.coffee.state import CoffeeState, StateReader
 
