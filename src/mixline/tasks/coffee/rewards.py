@@ -12,6 +12,7 @@ offset so that any state of a later stage pays more per step than any state of a
 """
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import NamedTuple
@@ -32,8 +33,20 @@ STIR_SPEED_CLIP = 0.3  # m/s: tangential tip speed counted by stir_progress
 CUP_SPEED_CLIP = 1.0  # m/s
 FORCE_EXCESS_CLIP = 5.0  # multiples of stir_max_force
 
-_GRASP_ROT = {o: torch.tensor(grasp_frame(o), dtype=torch.float64) for o in ("spoon", "cup")}
-_CUP_BASE = torch.tensor(scene.CUP_BASE, dtype=torch.float64)
+_HX, _HY, _HZ = scene.SPOON_HANDLE_HALF
+_CONSTANTS = {  # built once per device (creating tensors from Python lists costs more than the math)
+    "grasp_spoon": grasp_frame("spoon"), "grasp_cup": grasp_frame("cup"), "cup_base": scene.CUP_BASE,
+    # half-extents of each object along the (closing, across, along) axes of `_pads_in_object`
+    "half": [[_HY, _HX + PAD_HALF_X, _HZ + PAD_HALF_Z], [scene.CUP_OUTER_R, scene.CUP_OUTER_R, 0.5 * scene.CUP_HEIGHT]],
+}
+_DEVICE_CONSTANTS: dict = {}
+
+
+def _const(name: str, like: torch.Tensor) -> torch.Tensor:
+    key = (name, like.device, like.dtype)
+    if key not in _DEVICE_CONSTANTS:
+        _DEVICE_CONSTANTS[key] = torch.as_tensor(_CONSTANTS[name], dtype=like.dtype, device=like.device)
+    return _DEVICE_CONSTANTS[key]
 
 
 def _once(st: CoffeeState, key: str, fn):
@@ -66,12 +79,11 @@ def target_grip_rot(st: CoffeeState) -> torch.Tensor:
     h = horizontal (⟂ cup axis) direction from the cup arm's base to the cup, which is world x at
     rest. Equal to grasp_frame exactly for the objects at rest."""
     rot = st.obj_rot
-    g = {k: v.to(rot.device, rot.dtype) for k, v in _GRASP_ROT.items()}
     up = st.cup_up
-    h = st.obj_pos[:, 1] - _CUP_BASE.to(up.device, up.dtype)
+    h = st.obj_pos[:, 1] - _const("cup_base", up)
     h = _unit(h - (h * up).sum(-1, keepdim=True) * up)
     basis = torch.stack([h, torch.cross(up, h, dim=-1), up], dim=-1)
-    return torch.stack([rot[:, 0] @ g["spoon"], basis @ g["cup"]], dim=1)
+    return torch.stack([rot[:, 0] @ _const("grasp_spoon", rot), basis @ _const("grasp_cup", rot)], dim=1)
 
 
 def rotation(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
@@ -99,11 +111,7 @@ def _pads_in_object(st: CoffeeState):
     axes = torch.stack([u, torch.cross(up, u, dim=-1), up], dim=-1)  # (N, 3, 3) columns
     mid = pos[:, 1] + 0.5 * scene.CUP_HEIGHT * up
     cup = (pads[:, 1] - mid[:, None]) @ axes
-    hx, hy, hz = scene.SPOON_HANDLE_HALF
-    half = torch.tensor([[hy, hx + PAD_HALF_X, hz + PAD_HALF_Z],
-                         [scene.CUP_OUTER_R, scene.CUP_OUTER_R, 0.5 * scene.CUP_HEIGHT]],
-                        dtype=pads.dtype, device=pads.device)
-    return torch.stack([spoon, cup], dim=1), half
+    return torch.stack([spoon, cup], dim=1), _const("half", pads)
 
 
 def _straddle(c: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
@@ -124,7 +132,7 @@ def _around(st: CoffeeState) -> torch.Tensor:
     c, half = _once(st, "pads", _pads_in_object)
     side = _straddle(c[..., 0], half[:, 0])
     over = (c[..., 1:].abs() < half[:, None, 1:]).all(2)  # (N, 2 arms, 2 axes): both pads
-    return 0.5 * (side.double() + over.double().sum(-1))
+    return 0.5 * (over.sum(-1, dtype=torch.float64) + side)
 
 
 def around_term(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
@@ -150,7 +158,7 @@ def lift(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
 # -- stages 2 and 3: insert, stir ----------------------------------------------------------------
 def held(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     """Objects held by both fingers of their gripper (0..2): keeps the arms from letting go."""
-    return st.held.double().sum(1)
+    return st.held.sum(1, dtype=torch.float64)
 
 
 def _radial(st: CoffeeState) -> torch.Tensor:
@@ -216,7 +224,7 @@ def action(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
 def collision(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     """Number of arm contacts (arm-table/shelves, arm-other object, arm-arm) above collision_force."""
     f = torch.cat([st.arm_table_force, st.arm_other_object_force, st.arm_arm_force[:, None]], 1)
-    return (f > cfg.collision_force).double().sum(1)
+    return (f > cfg.collision_force).sum(1, dtype=torch.float64)
 
 
 def fall(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
@@ -270,7 +278,8 @@ def _bounds(cfg, names) -> tuple[float, float]:
     return lo, hi
 
 
-def stage_offsets(cfg) -> list[float]:
+@functools.lru_cache(maxsize=16)
+def stage_offsets(cfg) -> tuple[float, ...]:
     """Per-step offset of stages 0..3 (3 = all done) in the full task: each stage starts where the
     previous one's best ends, plus stage_bonus, so the worst state of stage k+1 out-pays the best of
     stage k (penalties common to all stages excluded: they are equal on both sides)."""
@@ -278,7 +287,12 @@ def stage_offsets(cfg) -> list[float]:
     off = [0.0]
     for k in range(3):
         off.append(off[k] + bounds[k][1] - bounds[k + 1][0] + cfg.stage_bonus)
-    return off
+    return tuple(off)
+
+
+@functools.lru_cache(maxsize=16)
+def _offsets_tensor(cfg, device) -> torch.Tensor:
+    return torch.tensor(stage_offsets(cfg), dtype=torch.float64, device=device)
 
 
 def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = None,
@@ -297,6 +311,6 @@ def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = 
     for name in COMMON_TERMS:
         out[name] = weight(cfg, name) * TERMS[name].fn(st, cfg, ctx)
     if offset:
-        off = torch.tensor(stage_offsets(cfg), dtype=torch.float64, device=stage.device)
+        off = _offsets_tensor(cfg, stage.device)
         out["stage_offset"] = off[stage.clamp(0, 3)]
     return out
