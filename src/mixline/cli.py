@@ -8,7 +8,7 @@ import sys
 
 from mixline.config import ConfigError
 
-COMMANDS = ("play", "bench")
+COMMANDS = ("play", "bench", "expert")
 
 
 def build_parser() -> argparse.ArgumentParser:
