@@ -144,6 +144,7 @@ def coffee_scene_xml(physics: PhysicsOptions = PhysicsOptions()) -> str:
     <light pos="-1 -1 1.5" dir="1 1 -1" diffuse="0.3 0.3 0.3" castshadow="false"/>
     <camera name="front" pos="1.45 -0.25 0.98" xyaxes="0.212 0.977 0 -0.489 0.106 0.866" fovy="43"/>
     <camera name="top" pos="0.3 0 2.1" xyaxes="0 1 0 -1 0 0" fovy="40"/>
+    <camera name="closeup" pos="0.66 -0.05 0.66" xyaxes="0.000 1.000 -0.000 -0.864 0.000 0.504" fovy="30"/>
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 {-TABLE_HEIGHT}" material="floor"/>
     <geom name="table" type="box" size="{franka._fmt(TABLE_HALF)}" pos="{franka._fmt(TABLE_POS)}" material="table"/>
     <geom name="spoon_rest" type="box" size="{franka._fmt(SPOON_REST_HALF)}" pos="{franka._fmt(SPOON_REST_POS)}" material="shelf"/>
