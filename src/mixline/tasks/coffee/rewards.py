@@ -57,14 +57,18 @@ def _once(st: CoffeeState, key: str, fn):
     return cache[key]
 
 
+def _grip_distance(st: CoffeeState) -> torch.Tensor:
+    return _once(st, "grip_distance", lambda s: torch.linalg.vector_norm(s.grip_pos - s.grasp_pos, dim=-1))
+
+
 def _unit(v: torch.Tensor) -> torch.Tensor:
-    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    return v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-9)
 
 
 # -- stage 1: grasp and lift -------------------------------------------------------------------
 def distance(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     """(1/(1+d²))², doubled inside 6 cm, doubled again inside 2 cm for the spoon (reference)."""
-    d = (st.grip_pos - st.grasp_pos).norm(dim=-1)  # (N, 2): arm i to object i
+    d = _grip_distance(st)  # (N, 2): arm i to object i
     r = (1.0 / (1.0 + d**2)) ** 2
     r = torch.where(d < 0.06, 2 * r, r)
     r[:, 0] = torch.where(d[:, 0] < 0.02, 2 * r[:, 0], r[:, 0])
@@ -145,7 +149,7 @@ def finger(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     c, half = _once(st, "pads", _pads_in_object)
     gap = (c[..., 0, 0] - c[..., 1, 0]).abs()
     closed = ((2 * FINGER_MAX - gap) / (2 * FINGER_MAX - 2 * half[:, 0])).clamp(0, 1)
-    near = (st.grip_pos - st.grasp_pos).norm(dim=-1) < NEAR
+    near = _grip_distance(st) < NEAR
     scale = torch.where(near, 1.0, FAR_SCALE)
     return (closed * scale * (around(st) >= 1.5)).sum(1)
 
@@ -162,7 +166,7 @@ def held(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
 
 
 def _radial(st: CoffeeState) -> torch.Tensor:
-    return st.tip_local[:, :2].norm(dim=1)
+    return torch.linalg.vector_norm(st.tip_local[:, :2], dim=1)
 
 
 def insert_xy(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
@@ -212,7 +216,7 @@ def stir_force(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
 
 def cup_still(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     """Cup linear speed (m/s, clipped at 1)."""
-    return st.obj_lin_vel[:, 1].norm(dim=-1).clamp(max=CUP_SPEED_CLIP)
+    return torch.linalg.vector_norm(st.obj_lin_vel[:, 1], dim=-1).clamp(max=CUP_SPEED_CLIP)
 
 
 # -- penalties of every stage ------------------------------------------------------------------

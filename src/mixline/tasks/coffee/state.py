@@ -118,7 +118,7 @@ class StateReader:
     def force(self, cols: torch.Tensor) -> torch.Tensor:
         """Norm of the net force of contact sensors starting at `cols` (layout: found, fx, fy, fz)."""
         idx = cols.unsqueeze(-1) + torch.arange(1, 4, device=cols.device)
-        return self.backend.sensordata[:, idx].norm(dim=-1)
+        return torch.linalg.vector_norm(self.backend.sensordata[:, idx], dim=-1)
 
     def read(self, actions: torch.Tensor) -> CoffeeState:
         return CoffeeState(self, actions)

@@ -36,7 +36,7 @@ def tip_in_cup_frame(s: CoffeeState) -> torch.Tensor:
 
 def tip_inside_cup(s: CoffeeState, depth: float, wall_margin: float = 0.0) -> torch.Tensor:
     p = tip_in_cup_frame(s)
-    radial = p[:, :2].norm(dim=1)
+    radial = torch.linalg.vector_norm(p[:, :2], dim=1)
     return ((radial < scene.CUP_INNER_R - wall_margin) & (p[:, 2] > 2 * scene.CUP_BOTTOM_HALF)
             & (p[:, 2] < scene.CUP_HEIGHT - depth))
 
