@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from mixline.config import ConfigError
-from mixline.data.state_bank import StateBank
+from mixline.data.state_bank import StateBank, model_signature
 from mixline.sim import scene
 from mixline.sim.franka import FINGER_MAX
 from mixline.sim.index import SceneIndex
@@ -51,9 +51,8 @@ class CoffeeTask(Task):
         self.finger_cols = torch.tensor([7, 8, 16, 17], device=dev)
         self.elbow_cols = torch.tensor([3, 12], device=dev)  # joint 4 of each arm
         self.revolute = torch.tensor(([1.0] * 7 + [0.0] * 2) * 2, dtype=torch.float64, device=dev)
-        self.site = {name: k for name, k in i.sites.items()}
-        self.obs_sites = torch.tensor([[self.site["spoon_grasp"], self.site["cup_grasp"]],
-                                       [self.site["spoon_arm/grip"], self.site["cup_arm/grip"]]], device=dev)
+        self.obs_sites = torch.tensor([[i.sites["spoon_grasp"], i.sites["cup_grasp"]],
+                                       [i.sites["spoon_arm/grip"], i.sites["cup_arm/grip"]]], device=dev)
         self.object_qpos = torch.cat([i.spoon_qpos, i.cup_qpos]).to(dev)
         n = backend.num_envs
         self.progress = success.Progress(n, dev)
@@ -98,7 +97,6 @@ class CoffeeTask(Task):
     # -- control ----------------------------------------------------------------------------
     def save_bank(self, env_ids, path, info: dict | None = None):
         """Save the current physics states and joint targets of `env_ids` as a state bank."""
-        from mixline.data.state_bank import model_signature
         ids = torch.as_tensor(env_ids).reshape(-1)
         bank = StateBank(self.backend.get_state(ids), self.targets[ids.to(self.device)].cpu().numpy(),
                          model_signature(self.backend.model), info or {})
