@@ -77,6 +77,18 @@ def test_distance_grows_as_the_tcp_approaches(st):
     assert vals[-1] == pytest.approx(4 + 2)  # spoon doubled twice, cup once
 
 
+def test_reach_slopes_all_the_way_from_the_home_distance(st, cfg):
+    grasp = st.grasp_pos
+    vals = []
+    for d in (0.16, 0.12, 0.08, 0.04, 0.02, 0.0):
+        g = grasp.clone()
+        g[..., 2] += d
+        vals.append(f(R.reach(st.replace(grip_pos=g), cfg)))
+    assert increasing(vals)
+    assert vals[-1] == pytest.approx(2.0)
+    assert vals[1] - vals[0] > 0.05  # where the reference kernel is flat (0.95 vs 0.99)
+
+
 def test_rotation_is_maximal_in_the_grasp_frame(st):
     # The resting objects' target frames are exactly grasp_frame.
     tgt = R.target_grip_rot(st)[0]

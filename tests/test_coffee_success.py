@@ -139,7 +139,7 @@ def test_full_task_advances_through_the_stages_in_order(monkeypatch):
     """coffee/full: stage k+1 counts only after stage k succeeded; conditions are scripted here."""
     from mixline.tasks.coffee import success as S
     script = {"lift": False, "insert": False, "turns": 0.0}
-    monkeypatch.setattr(S, "lifted_and_held", lambda st, h: torch.tensor([script["lift"]]))
+    monkeypatch.setattr(S, "arm_lifted_and_held", lambda st, h: torch.tensor([[script["lift"]] * 2]))
     monkeypatch.setattr(S, "inserted", lambda st, d, u: torch.tensor([script["insert"]]))
     monkeypatch.setattr(S.Progress, "stir", lambda self, st, stirring: torch.where(
         stirring, torch.tensor([script["turns"]], dtype=torch.float64), 0.0))

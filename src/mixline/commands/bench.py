@@ -31,10 +31,44 @@ def add_parser(subparsers) -> None:
     e.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
     e.add_argument("--out", default=None, help="also write the JSON result to this file")
     e.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    q = targets.add_parser(
+        "ppo", help="PPO update samples/s on a synthetic batch; sim vs learn time in real training",
+        description="Times one PPO update (the preset's epochs x minibatches) on a random batch shaped like "
+                    "the preset's rollout, at each thread count (median of repeats), then runs a few real "
+                    "training iterations and reports the fractions of wall-clock in simulation and learning.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    q.add_argument("--task", default="coffee/grasp_lift")
+    q.add_argument("--preset", default="cpu")
+    q.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    q.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts for the update")
+    q.add_argument("--repeats", type=int, default=5)
+    q.add_argument("--train-iterations", type=int, default=20, help="real training iterations (0 = skip)")
+    q.add_argument("--json", action="store_true")
+    q.add_argument("--out", default=None)
+    q.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
 
 
+def _emit(args, result: dict, table: str) -> int:
+    text = json.dumps(result, indent=2)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
+    print(text if args.json else table)
+    return 0
+
+
 def run(args) -> int:
+    if args.out and Path(args.out).is_dir():
+        raise ConfigError(f"--out {args.out} is a directory; give a file name")
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    if args.bench_target == "ppo":
+        return _run_ppo(args, log)
     if args.bench_target != "env":  # argparse restricts the choices; kept for direct callers
         raise ConfigError(f"unknown bench target '{args.bench_target}'")
     from mixline.bench.env_throughput import BenchConfig, format_table, run_benchmark
@@ -43,22 +77,25 @@ def run(args) -> int:
                       repeats=args.repeats, warmup_steps=args.warmup, slice_seconds=args.slice,
                       seed=args.seed)
     cfg.validate()
-    out = Path(args.out) if args.out else None
-    if out is not None and out.is_dir():
-        raise ConfigError(f"--out {out} is a directory; give a file name")
-
-    def log(msg: str) -> None:
-        print(msg, file=sys.stderr, flush=True)
-
     result = run_benchmark(cfg, log=None if args.quiet else log)
-    text = json.dumps(result, indent=2)
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text + "\n")
     if args.json:
-        print(text)
-        if not args.quiet:
-            log(format_table(result))
-    else:
-        print(format_table(result))
-    return 0
+        log(format_table(result))
+    return _emit(args, result, format_table(result))
+
+
+def _run_ppo(args, log) -> int:
+    if args.repeats < 1 or any(t < 1 for t in args.threads) or args.train_iterations < 0:
+        raise ConfigError("--repeats and --threads must be >= 1, --train-iterations >= 0")
+    from mixline.bench.ppo_learner import run_benchmark
+
+    r = run_benchmark(args.task, args.preset, args.sets, args.threads, args.repeats, args.train_iterations, log)
+    lines = [f"PPO update, {r['horizon']}x{r['num_envs']} samples, {r['epochs']} epochs x {r['minibatches']} "
+             f"minibatches, hidden {r['hidden']} ({'shared' if r['shared'] else 'separate'} actor/critic):"]
+    lines += [f"  {u['threads']} thread(s): {u['update_s_median']:.3f} s per update, {u['samples_per_s']:.0f} samples/s"
+              for u in r["update"]]
+    if "training" in r:
+        t = r["training"]
+        lines.append(f"training ({t['iterations_timed']} iterations): sim {100 * t['sim_fraction']:.1f}%, learn "
+                     f"{100 * t['learn_fraction']:.1f}%, other {100 * t['other_fraction']:.1f}%, "
+                     f"{t['env_steps_per_s']:.0f} env steps/s")
+    return _emit(args, r, "\n".join(lines))

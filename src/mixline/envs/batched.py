@@ -28,6 +28,7 @@ class BatchedEnv:
         self.episode_step = torch.zeros(n, dtype=torch.long, device=self.device)
         self.episode_return = torch.zeros(n, dtype=torch.float32, device=self.device)
         self._obs = None
+        self.last_info: dict | None = None  # info of the last step (actors that need sub-goal flags)
 
     # -- public API -------------------------------------------------------------------------
     @property
@@ -45,6 +46,7 @@ class BatchedEnv:
         self.episode_step.zero_()
         self.episode_return.zero_()
         self._obs = self.task.observe()
+        self.last_info = None
         return self._obs.clone()
 
     def step(self, actions: torch.Tensor):
@@ -72,7 +74,30 @@ class BatchedEnv:
             self.episode_return[ids] = 0
             obs[ids] = self.task.observe()[ids]
         self._obs = obs
+        self.last_info = info
         return obs.clone(), res.reward, terminated, truncated, info
+
+    @property
+    def last_obs(self) -> torch.Tensor:
+        """The observation the next action responds to (after any auto-reset)."""
+        if self._obs is None:
+            raise RuntimeError("call reset() before reading last_obs")
+        return self._obs
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue this env exactly (training checkpoints): physics of all
+        worlds, task bookkeeping, episode counters, the reset RNG and the last observation."""
+        return {"backend": self.backend.snapshot(), "task": self.task.state_dict(),
+                "episode_step": self.episode_step.clone(), "episode_return": self.episode_return.clone(),
+                "generator": self.generator.get_state(), "obs": None if self._obs is None else self._obs.clone()}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.backend.restore(d["backend"])
+        self.task.load_state_dict(d["task"])
+        self.episode_step.copy_(d["episode_step"])
+        self.episode_return.copy_(d["episode_return"])
+        self.generator.set_state(d["generator"])
+        self._obs = None if d["obs"] is None else d["obs"].clone().to(self.device)
 
     def get_physics_state(self, env_ids) -> np.ndarray:
         """Full physics state (mujoco mjSTATE_FULLPHYSICS layout) of the chosen envs, (len, nstate)."""

@@ -14,6 +14,9 @@ import numpy as np
 import torch
 
 FULL_PHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+# Everything mj_step reads (physics, controls, applied forces, solver warm start): restoring it
+# continues a world bit-for-bit.
+INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 class WorldPool:
@@ -152,6 +155,30 @@ class CpuBackend:
             mujoco.mj_setState(m, d, states[k], FULL_PHYSICS)
             mujoco.mj_forward(m, d)
         self._gather(ids)
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Exact state of every world and of the torch-visible buffers (for checkpoints)."""
+        size = mujoco.mj_stateSize(self.model, INTEGRATION)
+        worlds = np.empty((self.num_envs, size))
+        for i, d in enumerate(self.datas):
+            mujoco.mj_getState(self.model, d, worlds[i], INTEGRATION)
+        return {"worlds": worlds, **{k: v.copy() for k, v in self._np.items()}}
+
+    def restore(self, snap: dict[str, np.ndarray]) -> None:
+        """Inverse of `snapshot`: later steps repeat those after the snapshot bit-for-bit."""
+        worlds = np.asarray(snap["worlds"], dtype=np.float64)
+        size = mujoco.mj_stateSize(self.model, INTEGRATION)
+        if worlds.shape != (self.num_envs, size):
+            raise ValueError(f"snapshot holds worlds of shape {worlds.shape}, this backend needs "
+                             f"({self.num_envs}, {size}): different num_envs or model")
+        m = self.model
+        for i, d in enumerate(self.datas):
+            mujoco.mj_resetData(m, d)
+            mujoco.mj_setState(m, d, worlds[i], INTEGRATION)
+            mujoco.mj_forward(m, d)
+            mujoco.mj_setState(m, d, worlds[i], INTEGRATION)  # forward may touch the warm start
+        for k, v in self._np.items():
+            v[...] = snap[k]
 
     def close(self) -> None:
         self._pool.close()

@@ -26,6 +26,36 @@ class Task:
     action_dim: int
     episode_length: int
 
+    # Action columns per arm (wait training locks and masks them) and the columns the env overrides.
+    action_groups: dict[str, list[int]] = {}
+
+    def passive_actions(self) -> torch.Tensor | None:
+        """(action_dim,) bool: dims the task overwrites (the policy's values there have no effect)."""
+        return None
+
+    # Attributes holding per-env bookkeeping: saved and restored by state_dict (checkpoints).
+    state_attrs: tuple[str, ...] = ()
+
+    def state_dict(self) -> dict:
+        out = {}
+        for name in self.state_attrs:
+            obj = self
+            for part in name.split("."):
+                obj = getattr(obj, part)
+            out[name] = obj.clone()
+        return out
+
+    def load_state_dict(self, d: dict) -> None:
+        missing = set(self.state_attrs) - set(d)
+        if missing:
+            raise ValueError(f"task state lacks {sorted(missing)}")
+        for name in self.state_attrs:
+            *path, last = name.split(".")
+            obj = self
+            for part in path:
+                obj = getattr(obj, part)
+            setattr(obj, last, d[name].clone())
+
     def reset(self, env_ids: torch.Tensor, generator: torch.Generator) -> None:
         raise NotImplementedError
 

@@ -52,7 +52,9 @@ class CoffeeConfig:
     collision_force: float = 50.0  # N: an arm contact above this counts as a collision
     insert_target_depth: float = 0.04  # m below the rim where insert_depth saturates
     stage_bonus: float = 1.0  # full task: margin by which a later stage out-pays an earlier one, per step
-    w_distance: float = 2.0  # stage 1 (reference weights, lift re-scaled)
+    reach_scale: float = 0.1  # m: length scale of the reach term's tanh kernel
+    w_distance: float = 2.0  # stage 1 (reference weights, lift re-scaled; reach added)
+    w_reach: float = 2.0
     w_rotation: float = 0.5
     w_around: float = 0.25
     w_finger: float = 5.0
@@ -87,6 +89,7 @@ class CoffeeConfig:
         require(self.insert_target_depth > 0,
                 f"config key 'insert_target_depth' must be > 0, got {self.insert_target_depth}")
         require(self.stage_bonus >= 0, f"config key 'stage_bonus' must be >= 0, got {self.stage_bonus}")
+        require(self.reach_scale > 0, f"config key 'reach_scale' must be > 0, got {self.reach_scale}")
         require(self.stir_max_force > 0, f"config key 'stir_max_force' must be > 0, got {self.stir_max_force}")
         for key in self.__dataclass_fields__:
             if key.startswith("w_"):

@@ -75,6 +75,13 @@ def distance(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     return r.sum(1)
 
 
+def reach(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """1 - tanh(d / reach_scale) per arm: a slope over the whole approach. The reference kernel
+    above is flat between the home pose (TCP 11-16 cm from the grasp sites) and its 6 cm step
+    (0.95 vs 0.99), so alone it gives PPO nothing to climb there."""
+    return (1.0 - torch.tanh(_grip_distance(st) / cfg.reach_scale)).sum(1)
+
+
 def target_grip_rot(st: CoffeeState) -> torch.Tensor:
     """(N, 2, 3, 3) TCP frame each arm should grasp with: `grasp_frame` carried along with the object.
 
@@ -252,7 +259,7 @@ class Term(NamedTuple):
 
 
 TERMS: dict[str, Term] = {
-    "distance": Term(distance, 0, 6), "rotation": Term(rotation, -2, 2), "around": Term(around_term, 0, 3),
+    "distance": Term(distance, 0, 6), "reach": Term(reach, 0, 2), "rotation": Term(rotation, -2, 2), "around": Term(around_term, 0, 3),
     "finger": Term(finger, 0, 2), "lift": Term(lift, 0, 2),
     "held": Term(held, 0, 2), "insert_xy": Term(insert_xy, 0, 1), "insert_align": Term(insert_align, 0, 1),
     "insert_depth": Term(insert_depth, 0, 1), "cup_upright": Term(cup_upright, 0, 1),
@@ -262,7 +269,7 @@ TERMS: dict[str, Term] = {
     "cup_tilt": Term(cup_tilt, 0, math.pi),
 }
 STAGE_TERMS = (
-    ("distance", "rotation", "around", "finger", "lift"),
+    ("distance", "reach", "rotation", "around", "finger", "lift"),
     ("held", "insert_xy", "insert_align", "insert_depth", "cup_upright"),
     ("held", "stir_inside", "stir_progress", "stir_force", "cup_still", "cup_upright"),
 )

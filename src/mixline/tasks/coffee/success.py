@@ -21,8 +21,13 @@ from mixline.sim import scene
 from mixline.tasks.coffee.state import CoffeeState
 
 
+def arm_lifted_and_held(s: CoffeeState, lift_height: float) -> torch.Tensor:
+    """(N, 2): each object held by both fingers of its gripper and lifted lift_height."""
+    return s.held & (s.obj_height >= lift_height)
+
+
 def lifted_and_held(s: CoffeeState, lift_height: float) -> torch.Tensor:
-    return (s.held & (s.obj_height >= lift_height)).all(1)
+    return arm_lifted_and_held(s, lift_height).all(1)
 
 
 def cup_upright(s: CoffeeState, max_tilt_deg: float) -> torch.Tensor:

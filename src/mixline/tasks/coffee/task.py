@@ -26,6 +26,9 @@ STAGES = {"grasp_lift": 0, "insert": 1, "stir": 2, "full": 0}
 class CoffeeTask(Task):
     obs_dim = OBS_DIM
     action_dim = ACTION_DIM
+    action_groups = {"spoon_arm": list(range(9)), "cup_arm": list(range(9, 18))}
+    state_attrs = ("targets", "unheld", "last_actions", "time_seen", "progress.streak", "progress.stage_reached",
+                   "progress.stir_angle", "progress.prev_angle", "progress.was_stirring")
 
     def __init__(self, cfg: CoffeeConfig, backend):
         self.cfg = cfg
@@ -65,6 +68,13 @@ class CoffeeTask(Task):
             raise ConfigError(f"state bank '{cfg.state_bank}' holds {self.bank.targets.shape[1]} joint targets, "
                               f"this task has {ACTION_DIM}")
         self.reader = StateReader(i, backend, self.q_adr, self.qd_adr, self.q_low, self.q_high, self.rest_z)
+
+    def passive_actions(self) -> torch.Tensor | None:
+        if self.cfg.gripper != "auto":
+            return None
+        mask = torch.zeros(ACTION_DIM, dtype=torch.bool, device=self.device)
+        mask[self.finger_cols] = True
+        return mask
 
     # -- resets -----------------------------------------------------------------------------
     def reset(self, env_ids: torch.Tensor, generator: torch.Generator) -> None:
@@ -162,7 +172,9 @@ class CoffeeTask(Task):
         extras = {}
         now = torch.zeros(n, dtype=torch.bool, device=self.device)
         if 0 in need:
-            extras["grasp_lift_now"] = success.lifted_and_held(st, c.lift_height) & ~failure
+            # per arm: its own object held and lifted (the wait rule's sub-goal)
+            extras["subgoal"] = success.arm_lifted_and_held(st, c.lift_height) & ~failure[:, None]
+            extras["grasp_lift_now"] = extras["subgoal"].all(1)
             now = torch.where(stage == 0, extras["grasp_lift_now"], now)
         if need & {1, 2}:
             extras["insert_now"] = success.inserted(st, c.insert_depth, c.upright_deg) & ~failure

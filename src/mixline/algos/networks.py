@@ -1,0 +1,89 @@
+"""Actor-critic model: observation normalizer, MLP trunk(s), Gaussian head with a
+state-independent log-std, and a value head predicting normalized returns.
+
+`forward(obs)` is the deterministic policy (the action mean) with the normalizer applied, which is
+what TorchScript/ONNX export ships; `distribution`/`value` serve training.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from mixline.algos.normalizer import RunningNorm
+
+ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
+
+
+def mlp(sizes: list[int], activation: str, out_dim: int | None = None) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
+    if out_dim is not None:
+        layers.append(nn.Linear(sizes[-1], out_dim))
+    return nn.Sequential(*layers)
+
+
+class ActorCritic(nn.Module):
+    def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], activation: str = "elu",
+                 shared: bool = True, init_log_std: float = 0.0, obs_clip: float = 5.0):
+        super().__init__()
+        self.obs_dim, self.action_dim, self.shared = obs_dim, action_dim, shared
+        self.obs_norm = RunningNorm(obs_dim, clip=obs_clip)
+        self.value_norm = RunningNorm(1, clip=math.inf)
+        sizes = [obs_dim, *hidden]
+        if shared:
+            self.trunk = mlp(sizes, activation)
+            self.mu = nn.Linear(hidden[-1], action_dim)
+            self.v = nn.Linear(hidden[-1], 1)
+        else:
+            self.actor = mlp(sizes, activation, action_dim)
+            self.critic = mlp(sizes, activation, 1)
+        self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
+        self._init_heads()
+
+    def _init_heads(self) -> None:
+        # Small output layers: initial means near 0 and values near 0 (normalized).
+        for layer in (self.mu, self.v) if self.shared else (self.actor[-1], self.critic[-1]):
+            nn.init.orthogonal_(layer.weight, gain=0.01)
+            nn.init.zeros_(layer.bias)
+
+    def heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(action mean, normalized value (N,)) of raw observations."""
+        x = self.obs_norm(obs)
+        if self.shared:
+            h = self.trunk(x)
+            return self.mu(h), self.v(h).squeeze(-1)
+        return self.actor(x), self.critic(x).squeeze(-1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = self.obs_norm(obs)
+        return self.mu(self.trunk(x)) if self.shared else self.actor(x)
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        """Value in reward units (denormalized)."""
+        return self.value_norm.denormalize(self.heads(obs)[1].unsqueeze(-1)).squeeze(-1)
+
+    @property
+    def std(self) -> torch.Tensor:
+        return self.log_std.exp()
+
+
+def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor,
+                      mask: torch.Tensor) -> torch.Tensor:
+    """Σ over the unmasked action dims of the diagonal-Gaussian log-density (N,)."""
+    z = (actions - mean) * torch.exp(-log_std)
+    per_dim = -0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)
+    return (per_dim * mask).sum(-1)
+
+
+def gaussian_entropy(log_std: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return ((0.5 + 0.5 * math.log(2 * math.pi) + log_std) * mask).sum(-1)
+
+
+def gaussian_kl(mu_old, log_std_old, mu, log_std, mask) -> torch.Tensor:
+    """KL(old ‖ new) over the unmasked dims (N,)."""
+    var_old, var = torch.exp(2 * log_std_old), torch.exp(2 * log_std)
+    kl = log_std - log_std_old + (var_old + (mu_old - mu) ** 2) / (2 * var) - 0.5
+    return (kl * mask).sum(-1)

@@ -1,0 +1,153 @@
+"""PPO for batched torch envs (clipped surrogate, clipped value loss on normalized returns,
+adaptive-KL learning rate, bounds loss on action means, gradient clipping).
+
+The update reads a `RolloutStorage` whose `loss_mask` marks, per step and action dim, which actions
+the policy is trained on: arms locked or waiting (wait training) and dims the env overrides (the
+auto gripper) are left out of log-probabilities, entropy, KL and the bounds loss.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import nn
+
+from mixline.algos.networks import ActorCritic, gaussian_entropy, gaussian_kl, gaussian_log_prob
+from mixline.algos.storage import RolloutStorage, gae
+from mixline.config import require
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    # model (REFERENCE §2: rl_games shared MLP, ELU, log-std init 0)
+    hidden: tuple[int, ...] = (256, 128, 64)
+    activation: Literal["elu", "relu", "tanh", "silu"] = "elu"
+    shared: bool = True
+    init_log_std: float = 0.0
+    # rollout and loss
+    horizon: int = 32  # steps per env per iteration
+    epochs: int = 8
+    minibatches: int = 4
+    gamma: float = 0.99
+    lam: float = 0.95
+    reward_scale: float = 0.01
+    clip: float = 0.2
+    value_clip: float = 0.2  # on normalized values; 0 = no value clipping
+    value_coef: float = 4.0
+    entropy_coef: float = 0.0
+    bounds_coef: float = 1e-4
+    soft_bound: float = 1.1
+    max_grad_norm: float = 1.0
+    normalize_advantage: bool = True
+    # learning rate
+    lr: float = 5e-4
+    lr_schedule: Literal["adaptive", "fixed"] = "adaptive"
+    kl_target: float = 0.008
+    lr_min: float = 1e-5
+    lr_max: float = 1e-2
+
+    def validate(self) -> None:
+        for key in ("horizon", "epochs", "minibatches"):
+            require(getattr(self, key) >= 1, f"config key 'ppo.{key}' must be >= 1, got {getattr(self, key)}")
+        require(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
+                f"config key 'ppo.hidden' must be a non-empty list of positive sizes, got {self.hidden}")
+        require(0 < self.gamma <= 1, f"config key 'ppo.gamma' must be in (0, 1], got {self.gamma}")
+        require(0 <= self.lam <= 1, f"config key 'ppo.lam' must be in [0, 1], got {self.lam}")
+        require(self.lr > 0, f"config key 'ppo.lr' must be > 0, got {self.lr}")
+        require(self.clip > 0, f"config key 'ppo.clip' must be > 0, got {self.clip}")
+        require(self.kl_target > 0, f"config key 'ppo.kl_target' must be > 0, got {self.kl_target}")
+        require(0 < self.lr_min <= self.lr_max, "config keys 'ppo.lr_min' <= 'ppo.lr_max' must hold")
+        require(self.reward_scale > 0, f"config key 'ppo.reward_scale' must be > 0, got {self.reward_scale}")
+
+    def build_model(self, obs_dim: int, action_dim: int, obs_clip: float = 5.0) -> ActorCritic:
+        return ActorCritic(obs_dim, action_dim, list(self.hidden), self.activation, self.shared,
+                           self.init_log_std, obs_clip)
+
+
+def adapt_lr(lr: float, kl: float, cfg: PPOConfig) -> float:
+    """rsl_rl's rule: ÷1.5 above 2·KL*, ×1.5 below KL*/2, kept within [lr_min, lr_max]."""
+    if kl > 2.0 * cfg.kl_target:
+        lr = lr / 1.5
+    elif kl < 0.5 * cfg.kl_target:
+        lr = lr * 1.5
+    return min(max(lr, cfg.lr_min), cfg.lr_max)
+
+
+@dataclass
+class PPO:
+    model: ActorCritic
+    cfg: PPOConfig
+    lr: float = field(init=False)
+
+    def __post_init__(self):
+        self.lr = self.cfg.lr
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.lr)
+
+    def returns(self, storage: RolloutStorage, last_values: torch.Tensor):
+        return gae(storage.rewards, storage.values, storage.dones, last_values, self.cfg.gamma, self.cfg.lam)
+
+    def update(self, storage: RolloutStorage, advantages: torch.Tensor, returns: torch.Tensor,
+               generator: torch.Generator) -> dict[str, float]:
+        """Epochs × minibatches of gradient steps; returns mean losses and statistics."""
+        cfg, model = self.cfg, self.model
+        vn = model.value_norm
+        vn.update(returns.reshape(-1, 1))  # value targets in the (updated) normalized space
+        norm = lambda v: ((v - vn.mean.float()) / torch.sqrt(vn.var + vn.eps).float())
+        data = storage.flat(advantages=advantages, returns=returns)
+        if cfg.normalize_advantage:
+            a = data["advantages"]
+            data["advantages"] = (a - a.mean()) / (a.std() + 1e-8)
+        data["target_n"], data["old_value_n"] = norm(data["returns"]), norm(data["values"])
+        self._old_log_std = model.log_std.detach().clone()  # the std the rollout sampled with
+        total = data["obs"].shape[0]
+        size = max(1, total // cfg.minibatches)
+        sums: dict[str, float] = {}
+        steps = 0
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(total, generator=generator, device=data["obs"].device)
+            for start in range(0, size * cfg.minibatches, size):
+                mb = {k: v[perm[start:start + size]] for k, v in data.items()}
+                stats = self._step(mb)
+                for k, v in stats.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                steps += 1
+        out = {k: v / steps for k, v in sums.items()}
+        out["lr"] = self.lr  # after the last minibatch (what the next update starts from)
+        return out
+
+    def _step(self, mb: dict[str, torch.Tensor]) -> dict[str, float]:
+        cfg, model = self.cfg, self.model
+        mask = mb["loss_mask"]
+        active = mask.sum(-1).clamp_min(1.0)
+        mu, value_n = model.heads(mb["obs"])
+        log_std = model.log_std.expand_as(mu)
+        log_prob = gaussian_log_prob(mb["actions"], mu, log_std, mask)
+        with torch.no_grad():
+            kl = gaussian_kl(mb["mu"], self._old_log_std.expand_as(mu), mu, log_std, mask).mean()
+        if cfg.lr_schedule == "adaptive":
+            self.lr = adapt_lr(self.lr, float(kl), cfg)
+            for g in self.optimizer.param_groups:
+                g["lr"] = self.lr
+        lr_used = self.lr
+        ratio = torch.exp(log_prob - mb["log_prob"])
+        adv = mb["advantages"]
+        surrogate = -torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv).mean()
+        target, old = mb["target_n"], mb["old_value_n"]
+        v_loss = (value_n - target) ** 2
+        if cfg.value_clip > 0:
+            clipped = old + (value_n - old).clamp(-cfg.value_clip, cfg.value_clip)
+            v_loss = torch.max(v_loss, (clipped - target) ** 2)
+        v_loss = v_loss.mean()
+        entropy = (gaussian_entropy(log_std, mask)).mean()
+        b = cfg.soft_bound
+        bounds = ((((mu - b).clamp_min(0) ** 2 + (mu + b).clamp_max(0) ** 2) * mask).sum(-1) / active).mean()
+        loss = surrogate + cfg.value_coef * v_loss - cfg.entropy_coef * entropy + cfg.bounds_coef * bounds
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+        self.optimizer.step()
+        clip_frac = ((ratio - 1).abs() > cfg.clip).float().mean()
+        return {"loss/policy": surrogate.item(), "loss/value": v_loss.item(), "loss/entropy": entropy.item(),
+                "loss/bounds": bounds.item(), "ppo/kl": kl.item(), "ppo/clip_fraction": clip_frac.item(),
+                "ppo/grad_norm": grad_norm.item(), "ppo/lr_mean": lr_used}

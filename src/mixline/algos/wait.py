@@ -1,0 +1,144 @@
+"""Wait training: which arms learn when, and the in-episode wait rule.
+
+A schedule is a list of phases, each naming the action groups (arms) that learn. Locked arms get
+zero actions, so their joint targets hold, and their action dims are masked out of the policy loss.
+A phase advances when the success rate of its learning arms over the last `window` finished
+episodes reaches `advance_success` (with at least `window` episodes seen in the phase), or when
+its `max_iterations` budget is spent; the last phase lasts to the end of training.
+
+In-episode rule (`hold`): an arm whose sub-goal holds now (the task's per-arm "subgoal" flag, e.g.
+its object lifted in hand) keeps still while another learning arm has not reached its own, so the
+first arm to succeed does not wander off while the other catches up. Waiting dims are masked out of
+the loss like locked ones (the policy did not choose them).
+
+`mode: off` is the ablation: one phase with every arm learning and no in-episode rule.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+
+from mixline.config import ConfigError, require
+
+
+@dataclass(frozen=True)
+class WaitPhase:
+    name: str
+    learn: tuple[str, ...]  # action groups (arms) that act and learn
+    advance_success: float = 1.0  # success rate of the learning arms that ends the phase (>1: never)
+    max_iterations: int = 0  # budget in iterations; 0 = no budget
+
+    @classmethod
+    def from_dict(cls, d: dict) -> WaitPhase:
+        unknown = set(d) - {"name", "learn", "advance_success", "max_iterations"}
+        if unknown:
+            raise ConfigError(f"config key 'wait.phases': unknown phase key(s) {sorted(unknown)}")
+        if "learn" not in d:
+            raise ConfigError(f"config key 'wait.phases': phase {d.get('name', '?')!r} needs 'learn' (arm names)")
+        learn = d["learn"]
+        learn = (learn,) if isinstance(learn, str) else tuple(learn)
+        return cls(str(d.get("name", "+".join(learn))), learn, float(d.get("advance_success", 1.0)),
+                   int(d.get("max_iterations", 0)))
+
+
+@dataclass(frozen=True)
+class WaitConfig:
+    mode: Literal["on", "off"] = "on"
+    phases: tuple[WaitPhase, ...] = ()  # empty: one phase, every arm learning
+    hold: bool = True  # the in-episode wait rule (needs a task with per-arm sub-goals)
+    window: int = 100  # finished episodes the phase success rate is measured over
+
+    def validate(self) -> None:
+        require(self.window >= 1, f"config key 'wait.window' must be >= 1, got {self.window}")
+        for p in self.phases:
+            require(len(p.learn) >= 1, f"config key 'wait.phases': phase '{p.name}' learns no arm")
+            require(p.max_iterations >= 0, f"config key 'wait.phases': phase '{p.name}' has a negative budget")
+
+
+class WaitSchedule:
+    """Per-step action masks from the phase and the in-episode rule; tracks phase progress."""
+
+    def __init__(self, cfg: WaitConfig, groups: dict[str, list[int]], action_dim: int,
+                 passive: torch.Tensor | None, device):
+        self.cfg = cfg
+        self.groups = groups
+        names = list(groups)
+        phases = cfg.phases if cfg.mode == "on" and cfg.phases else (WaitPhase("all", tuple(names)),)
+        for p in phases:
+            bad = [g for g in p.learn if g not in groups]
+            if bad:
+                raise ConfigError(f"config key 'wait.phases': phase '{p.name}' names unknown arm(s) {bad} "
+                                  f"(this task has {names})")
+        self.phases = phases
+        self.hold = cfg.mode == "on" and cfg.hold
+        self.device = device
+        self.group_cols = torch.zeros((len(names), action_dim), device=device)  # (G, A) 0/1
+        for k, g in enumerate(names):
+            self.group_cols[k, groups[g]] = 1.0
+        self.trainable = 1.0 - (passive.float().to(device) if passive is not None else torch.zeros(action_dim, device=device))
+        self.names = names
+        self.phase = 0
+        self.phase_start = 0  # iteration the phase began
+        self.recent: deque[bool] = deque(maxlen=cfg.window)
+
+    # -- masks ------------------------------------------------------------------------------
+    @property
+    def learning(self) -> torch.Tensor:
+        """(G,) bool: groups learning in the current phase."""
+        learn = self.phases[self.phase].learn
+        return torch.tensor([g in learn for g in self.names], device=self.device)
+
+    def masks(self, subgoal: torch.Tensor | None, num_envs: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(act, loss) masks (N, A): which action dims are applied, and which are trained on.
+        `subgoal` (N, G) bool: per-arm sub-goal reached at the current state, or None."""
+        active = self.learning.expand(num_envs, -1)  # (N, G)
+        if self.hold and subgoal is not None and len(self.phases[self.phase].learn) > 1:
+            waiting_for = active & ~subgoal  # learning arms still working
+            others_busy = (waiting_for.sum(1, keepdim=True) - waiting_for.long()) > 0
+            active = active & ~(subgoal & others_busy)
+        act = active.float() @ self.group_cols  # (N, A)
+        return act, act * self.trainable
+
+    # -- phase progress ---------------------------------------------------------------------
+    def record(self, reached: torch.Tensor, success: torch.Tensor) -> None:
+        """Finished episodes: `reached` (E, G) sub-goals reached during each, `success` (E,) task
+        success. The phase's measure: all its learning arms reached their sub-goal (or, for a task
+        without sub-goals, task success)."""
+        learn = self.learning
+        ok = reached[:, learn].all(1) if reached is not None else success
+        if bool(learn.all()):
+            ok = success
+        self.recent.extend(bool(x) for x in ok.tolist())
+
+    @property
+    def success_rate(self) -> float:
+        return sum(self.recent) / len(self.recent) if self.recent else 0.0
+
+    def advance(self, iteration: int) -> bool:
+        """Move to the next phase when the current one is done; True if it moved."""
+        if self.phase >= len(self.phases) - 1:
+            return False
+        p = self.phases[self.phase]
+        by_rate = len(self.recent) >= self.cfg.window and self.success_rate >= p.advance_success
+        by_budget = p.max_iterations > 0 and iteration + 1 - self.phase_start >= p.max_iterations
+        if not (by_rate or by_budget):
+            return False
+        self.phase += 1
+        self.phase_start = iteration + 1
+        self.recent.clear()
+        return True
+
+    @property
+    def phase_name(self) -> str:
+        return self.phases[self.phase].name
+
+    def state_dict(self) -> dict:
+        return {"phase": self.phase, "phase_start": self.phase_start, "recent": list(self.recent)}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.phase, self.phase_start = int(d["phase"]), int(d["phase_start"])
+        self.recent.clear()
+        self.recent.extend(d["recent"])

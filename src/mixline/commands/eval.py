@@ -1,0 +1,128 @@
+"""`mixline eval`: success rate (95% CI), return, per-term rewards and episode length of a trained
+policy; optional video, state bank of its success states, and TorchScript/ONNX export."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from mixline.commands.common import check_episode_args, result_table, video_recorder
+from mixline.config import ConfigError
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "eval", help="evaluate a trained policy",
+        description="Runs the deterministic policy (the Gaussian mean) of a training checkpoint on a task, "
+                    "episodes ending at success, with the env config it was trained with (plus --set env.*), "
+                    "and reports success with a 95%% Wilson interval, mean return, per-term reward means "
+                    "and episode length. The in-episode wait rule applies as trained (--wait-rule).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("checkpoint", help="a checkpoint file or a run folder (uses checkpoints/latest.pt)")
+    p.add_argument("--task", default=None, help="task to evaluate on (default: the one trained on)")
+    p.add_argument("--episodes", type=int, default=256)
+    p.add_argument("--num-envs", type=int, default=64)
+    p.add_argument("--seed", type=int, default=1000, help="env seed (use one not seen in training)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="env.KEY=VALUE",
+                   help="override an env config key for evaluation")
+    p.add_argument("--state-bank", default=None, help="insert/stir: reset from this bank (default: the training one)")
+    p.add_argument("--wait-rule", choices=("auto", "on", "off"), default="auto",
+                   help="in-episode wait rule: as trained (auto), forced on or off")
+    p.add_argument("--save-bank", default=None, help="save the success end states here (.npz) for the next stage")
+    p.add_argument("--export", default=None, help="write policy.pt (TorchScript) and policy.onnx to this folder")
+    p.add_argument("--video", default=None, help="record env 0's first episode to this .mp4/.gif")
+    p.add_argument("--threads", type=int, default=0, help="physics threads (0 = all cores)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=run)
+
+
+class PolicyActor:
+    """Deterministic policy on the env's last observation, with the wait schedule's masks."""
+
+    def __init__(self, env, policy, wait=None):
+        self.env, self.policy, self.wait = env, policy, wait
+
+    def act(self):
+        import torch
+        with torch.no_grad():
+            a = self.policy(self.env.last_obs)
+        if self.wait is None:
+            return a
+        info = self.env.last_info
+        sub = None
+        if info is not None and info.get("subgoal") is not None:
+            sub = info["subgoal"] & ~info["done"].unsqueeze(-1)
+        act_mask, _ = self.wait.masks(sub, self.env.num_envs)
+        return a * act_mask
+
+
+def run(args) -> int:
+    check_episode_args(args)
+    import torch
+
+    from mixline.algos.wait import WaitConfig, WaitSchedule
+    from mixline.envs.registry import make_env
+    from mixline.evaluation import run_episodes, save_success_bank, summarize
+    from mixline.train.config import parse_sets
+    from mixline.train.export import export_onnx, export_torchscript, load_policy
+
+    t_start = time.perf_counter()
+    torch.set_num_threads(1)
+    policy, cfg, ckpt = load_policy(args.checkpoint)
+    task = args.task or cfg.task
+    sets = parse_sets(args.sets)
+    if set(sets) - {"env"}:
+        raise ConfigError("eval --set takes env.KEY=VALUE only")
+    env_kw = {**cfg.env, **sets.get("env", {}), "terminate_on_success": True, "num_threads": args.threads}
+    if args.state_bank:
+        env_kw["state_bank"] = args.state_bank
+    if task.split("/")[-1] not in ("insert", "stir"):
+        env_kw.pop("state_bank", None)
+    elif not env_kw.get("state_bank"):
+        raise ConfigError(f"{task} starts from a state bank: pass --state-bank FILE")
+    env = make_env(task, num_envs=args.num_envs, seed=args.seed, **env_kw)
+    if env.obs_dim != policy.model.obs_dim or env.action_dim != policy.model.action_dim:
+        env.close()
+        raise ConfigError(f"checkpoint policy maps {policy.model.obs_dim} -> {policy.model.action_dim}, "
+                          f"{task} has obs {env.obs_dim}, actions {env.action_dim}")
+    wait_cfg = cfg.wait
+    if args.wait_rule != "auto":
+        wait_cfg = WaitConfig(mode="on", phases=cfg.wait.phases, hold=args.wait_rule == "on", window=cfg.wait.window)
+    wait = WaitSchedule(wait_cfg, env.task.action_groups, env.action_dim, env.task.passive_actions(), env.device)
+    wait.load_state_dict({**ckpt["wait"], "recent": []}) if wait_cfg.mode == "on" and cfg.wait.mode == "on" else None
+    try:
+        writer, on_step = video_recorder(args.video, env) if args.video else (None, None)
+        try:
+            if not args.quiet:
+                print(f"evaluating {ckpt['path']} on {task}: {args.episodes} episodes, {args.num_envs} envs, "
+                      f"seed {args.seed}", file=sys.stderr)
+            ep_run = run_episodes(env, PolicyActor(env, policy, wait), args.episodes,
+                                  record_success_states=bool(args.save_bank), on_step=on_step)
+        finally:
+            if writer is not None:
+                writer.close()
+        summary = summarize(ep_run, task.split("/")[-1])
+        if args.save_bank:
+            save_success_bank(env, ep_run, args.save_bank, {"source": f"mixline eval {task}",
+                                                            "checkpoint": ckpt["path"], "seed": args.seed,
+                                                            "episodes": ep_run.episodes})
+            summary["saved_bank"] = {"path": str(args.save_bank), "rows": len(ep_run.success_states)}
+    finally:
+        env.close()
+    result = {**summary, "checkpoint": ckpt["path"], "trained_iterations": ckpt["iteration"],
+              "trained_env_steps": ckpt["env_steps"], "seed": args.seed, "num_envs": args.num_envs,
+              "episode_length": env.episode_length, "env_config": {k: v for k, v in env_kw.items() if k != "num_threads"},
+              "wait_rule": wait.hold, "wait_phase": wait.phase_name,
+              "total_wall_clock_s": round(time.perf_counter() - t_start, 2)}
+    if args.export:
+        out = Path(args.export)
+        result["export"] = {"torchscript": str(export_torchscript(policy, out / "policy.pt"))}
+        onnx = export_onnx(policy, out / "policy.onnx")
+        result["export"]["onnx"] = str(onnx) if onnx else None
+    if args.video:
+        result["video"] = str(args.video)
+    print(json.dumps(result, indent=2) if args.json else result_table(result))
+    return 0

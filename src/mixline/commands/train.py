@@ -1,0 +1,125 @@
+"""`mixline train`: PPO with wait training on a task, from a preset plus `--set` overrides."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from mixline.config import ConfigError
+
+STAGE_CHAIN = {"coffee/insert": "grasp_lift", "coffee/stir": "insert"}
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train", help="train a policy with PPO (+ wait training)",
+        description="Trains PPO on a task. The preset (configs/train/<preset>.yaml) sets env count, horizon, "
+                    "minibatches, wait phases and budgets; --set section.key=value overrides any key "
+                    "(sections run, ppo, wait, env; 'wait=off' switches wait training off). Writes "
+                    "RUN_DIR/{config.json,history.jsonl,tb/,checkpoints/latest.pt,policy.pt}; --resume continues "
+                    "RUN_DIR's checkpoint exactly where it stopped.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--task", default="coffee/grasp_lift", help="registered task name")
+    p.add_argument("--preset", default="cpu", help="smoke | cpu | gpu, or a path to a YAML preset")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. ppo.lr=3e-4, run.num_envs=128, env.gripper=auto, wait=off")
+    p.add_argument("--run-dir", default=None, help="output folder (default runs/train/<stage>-<preset>-s<seed>)")
+    p.add_argument("--resume", action="store_true", help="continue the checkpoint in --run-dir")
+    p.add_argument("--bank-from", choices=("expert",), default=None,
+                   help="insert/stir: build the start state bank with the scripted expert "
+                        "(otherwise pass --set env.state_bank=FILE, e.g. from `mixline eval --save-bank`)")
+    p.add_argument("--bank-episodes", type=int, default=512, help="expert episodes for --bank-from")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+
+
+RESUME_KEYS = {"run.max_iterations", "run.max_minutes", "run.stop_success", "run.checkpoint_every"}
+
+
+def _default_run_dir(cfg) -> Path:
+    wait = "" if cfg.wait.mode == "on" else "-nowait"
+    return Path("runs") / "train" / f"{cfg.task.split('/')[-1]}-{cfg.preset}{wait}-s{cfg.run.seed}"
+
+
+def run(args) -> int:
+    import torch
+
+    from mixline.train import checkpoint
+    from mixline.train.config import TrainConfig, make_config, parse_sets
+    from mixline.train.export import DeterministicPolicy, export_onnx, export_torchscript
+    from mixline.train.runner import OnPolicyRunner
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    ckpt = None
+    if args.resume:
+        if not args.run_dir:
+            raise ConfigError("--resume needs --run-dir (the folder of the run to continue)")
+        ckpt = checkpoint.load(args.run_dir)
+        sets = parse_sets(args.sets)
+        changed = {f"{s}.{k}" for s, kv in sets.items() for k in kv}
+        if changed - RESUME_KEYS:
+            raise ConfigError(f"--resume can only change {sorted(RESUME_KEYS)}, not {sorted(changed - RESUME_KEYS)}")
+        d = ckpt["config"]
+        for s, kv in sets.items():
+            d[s] = {**d[s], **kv}
+        cfg = TrainConfig.from_dict(d)
+        run_dir = Path(args.run_dir)
+    else:
+        cfg = make_config(args.task, args.preset, args.sets)
+        run_dir = Path(args.run_dir) if args.run_dir else _default_run_dir(cfg)
+        if (run_dir / "checkpoints" / "latest.pt").exists():
+            raise ConfigError(f"run folder {run_dir} already holds a checkpoint; pass --resume to continue it "
+                              "or --run-dir for a new run")
+        if cfg.task in STAGE_CHAIN and not cfg.env.get("state_bank"):
+            if args.bank_from != "expert":
+                raise ConfigError(f"{cfg.task} starts from end states of coffee/{STAGE_CHAIN[cfg.task]}: pass "
+                                  "--set env.state_bank=FILE (e.g. from `mixline eval CKPT --save-bank FILE`) "
+                                  "or --bank-from expert")
+            from mixline.control.expert import build_bank
+            bank = run_dir / "start_bank.npz"
+            log(f"building the start bank with the scripted expert -> {bank}")
+            build_bank(STAGE_CHAIN[cfg.task], bank, args.bank_episodes, min(64, args.bank_episodes),
+                       cfg.run.seed + 1000, log)
+            d = cfg.to_dict()
+            d["env"] = {**cfg.env, "state_bank": str(bank)}
+            cfg = TrainConfig.from_dict(d)
+
+    runner = OnPolicyRunner(cfg, run_dir, log=log)
+    if ckpt is not None:
+        runner.load_state_dict(ckpt)
+        log(f"resumed {run_dir} at iteration {runner.iteration} ({runner.env_steps} env steps)")
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=cfg.run.max_iterations, initial=runner.iteration, unit="it", dynamic_ncols=True,
+                   file=sys.stderr)
+
+    def progress(rec: dict) -> None:
+        if bar is None:
+            return
+        bar.update(1)
+        bar.set_postfix({"success": f"{rec['rollout/success_rolling']:.2f}",
+                         "steps/s": f"{rec['perf/env_steps_per_s']:.0f}", "phase": rec["wait/phase_name"],
+                         "return": f"{rec.get('rollout/return', float('nan')):.1f}"}, refresh=False)
+
+    try:
+        reason = runner.train(progress)
+    finally:
+        if bar is not None:
+            bar.close()
+        runner.close()
+    policy = DeterministicPolicy(runner.model.cpu()).eval()
+    torch.set_num_threads(1)
+    export_torchscript(policy, run_dir / "policy.pt")
+    onnx = export_onnx(policy, run_dir / "policy.onnx")
+    summary = {"run_dir": str(run_dir), "stop": reason, "iterations": runner.iteration,
+               "env_steps": runner.env_steps, "wall_clock_s": round(runner.elapsed_s, 1),
+               "rolling_success": runner.history[-1]["rollout/success_rolling"] if runner.history else 0.0,
+               "wait_phase": runner.wait.phase_name, "policy": str(run_dir / "policy.pt"),
+               "onnx": str(onnx) if onnx else None}
+    print(json.dumps(summary))
+    return 0 if reason != "interrupted" else 130

@@ -1,0 +1,139 @@
+"""Training configuration: `run`, `ppo`, `wait` and `env` sections, YAML presets, `--set` overrides.
+
+Presets live in configs/train/<preset>.yaml: a `defaults` block and optional per-task blocks under
+`tasks:` that override it. Every key is overridable from the command line as `section.key=value`
+(values parsed as YAML, so `ppo.hidden=[128,64]` works); `wait=off` is short for `wait.mode=off`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from mixline.algos.ppo import PPOConfig
+from mixline.algos.wait import WaitConfig, WaitPhase
+from mixline.config import ConfigError, apply_overrides, require
+
+PRESET_DIR = Path(__file__).resolve().parents[3] / "configs" / "train"
+SECTIONS = ("run", "ppo", "wait", "env")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    num_envs: int = 64
+    max_iterations: int = 1000
+    max_minutes: float = 0.0  # wall-clock budget (0 = none); the run checkpoints and stops there
+    seed: int = 0
+    learn_threads: int = 0  # torch threads for the update (0 = all cores); rollouts use 1
+    checkpoint_every: int = 25  # iterations
+    stop_success: float = 0.0  # stop once the rolling task success reaches this (final wait phase; 0 = off)
+    success_window: int = 200  # finished episodes in the rolling success rate
+
+    def validate(self) -> None:
+        require(self.num_envs >= 1, f"config key 'run.num_envs' must be >= 1, got {self.num_envs}")
+        require(self.max_iterations >= 1, f"config key 'run.max_iterations' must be >= 1, got {self.max_iterations}")
+        require(self.max_minutes >= 0, f"config key 'run.max_minutes' must be >= 0, got {self.max_minutes}")
+        require(self.checkpoint_every >= 1,
+                f"config key 'run.checkpoint_every' must be >= 1, got {self.checkpoint_every}")
+        require(self.success_window >= 1, f"config key 'run.success_window' must be >= 1, got {self.success_window}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    task: str
+    run: RunConfig = field(default_factory=RunConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    wait: WaitConfig = field(default_factory=WaitConfig)
+    env: dict = field(default_factory=dict)  # env overrides (validated when the env is built)
+    preset: str = ""
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["ppo"]["hidden"] = list(self.ppo.hidden)
+        d["wait"]["phases"] = [dataclasses.asdict(p) | {"learn": list(p.learn)} for p in self.wait.phases]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        return build(d["task"], {k: d.get(k, {}) for k in SECTIONS}, preset=d.get("preset", ""))
+
+
+def _section(name: str, cfg, values: dict):
+    if not isinstance(values, dict):
+        raise ConfigError(f"config section '{name}' must be a mapping, got {values!r}")
+    values = dict(values)
+    if name == "ppo" and "hidden" in values:
+        h = values["hidden"]
+        if not isinstance(h, (list, tuple)) or not all(isinstance(x, int) and not isinstance(x, bool) for x in h):
+            raise ConfigError(f"config key 'ppo.hidden' must be a list of integers, got {h!r}")
+        values["hidden"] = tuple(h)
+    if name == "wait" and "phases" in values:
+        ph = values["phases"] or []
+        if not isinstance(ph, (list, tuple)) or not all(isinstance(p, (dict, WaitPhase)) for p in ph):
+            raise ConfigError(f"config key 'wait.phases' must be a list of mappings, got {ph!r}")
+        values["phases"] = tuple(p if isinstance(p, WaitPhase) else WaitPhase.from_dict(p) for p in ph)
+    return apply_overrides(cfg, values, where=f"{name} config")
+
+
+def build(task: str, sections: dict, preset: str = "") -> TrainConfig:
+    unknown = set(sections) - set(SECTIONS)
+    if unknown:
+        raise ConfigError(f"unknown config section(s) {sorted(unknown)} (known: {list(SECTIONS)})")
+    env = sections.get("env", {}) or {}
+    if not isinstance(env, dict):
+        raise ConfigError(f"config section 'env' must be a mapping, got {env!r}")
+    return TrainConfig(task=task, run=_section("run", RunConfig(), sections.get("run", {}) or {}),
+                       ppo=_section("ppo", PPOConfig(), sections.get("ppo", {}) or {}),
+                       wait=_section("wait", WaitConfig(), sections.get("wait", {}) or {}),
+                       env=dict(env), preset=preset)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+    for sec, values in over.items():
+        if isinstance(values, dict) and isinstance(out.get(sec), dict):
+            out[sec] = {**out[sec], **values}
+        else:
+            out[sec] = values
+    return out
+
+
+def parse_sets(items: list[str]) -> dict:
+    """['ppo.lr=1e-4', 'wait=off'] -> {'ppo': {'lr': 1e-4}, 'wait': {'mode': 'off'}}."""
+    out: dict = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError(f"--set expects section.key=value, got '{item}'")
+        key, raw = item.split("=", 1)
+        value = yaml.safe_load(raw) if raw.strip() else ""
+        if key == "wait":
+            key = "wait.mode"
+        if isinstance(value, bool) and key == "wait.mode":  # YAML reads on/off as booleans
+            value = "on" if value else "off"
+        if "." not in key:
+            raise ConfigError(f"--set key '{key}' must be section.key with section one of {list(SECTIONS)}")
+        sec, name = key.split(".", 1)
+        if sec not in SECTIONS:
+            raise ConfigError(f"--set key '{key}': unknown section '{sec}' (known: {list(SECTIONS)})")
+        out.setdefault(sec, {})[name] = value
+    return out
+
+
+def load_preset(preset: str, task: str) -> dict:
+    path = Path(preset) if preset.endswith((".yaml", ".yml")) else PRESET_DIR / f"{preset}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+        raise ConfigError(f"unknown preset '{preset}' (no file {path}; known presets: {known})")
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"preset file {path} must hold a mapping")
+    tasks = data.get("tasks", {}) or {}
+    sections = _merge(data.get("defaults", {}) or {}, tasks.get(task, {}) or {})
+    return sections
+
+
+def make_config(task: str, preset: str, sets: list[str] | None = None) -> TrainConfig:
+    sections = _merge(load_preset(preset, task), parse_sets(sets or []))
+    return build(task, sections, preset=preset)

@@ -1,0 +1,243 @@
+"""`OnPolicyRunner`: rollouts on a batched env, PPO updates, wait schedule, logging, checkpoints.
+
+One iteration = `ppo.horizon` env steps on all envs, then one PPO update. Everything random draws
+from explicit generators (env resets: the env's; actions and minibatches: the runner's), and the
+checkpoint holds them with the model, optimizer, normalizers, env state and wait phase, so a
+resumed run repeats an uninterrupted one bit-for-bit on CPU.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import deque
+from pathlib import Path
+
+import torch
+
+from mixline.algos.networks import gaussian_log_prob
+from mixline.algos.ppo import PPO
+from mixline.algos.storage import RolloutStorage
+from mixline.algos.wait import WaitSchedule
+from mixline.train import checkpoint
+from mixline.train.config import TrainConfig
+
+
+def make_train_env(cfg: TrainConfig, num_envs: int | None = None, seed: int | None = None):
+    from mixline.envs.registry import make_env
+    return make_env(cfg.task, num_envs=num_envs or cfg.run.num_envs,
+                    seed=cfg.run.seed if seed is None else seed, **cfg.env)
+
+
+class OnPolicyRunner:
+    def __init__(self, cfg: TrainConfig, run_dir, log=None, writer=True, env=None):
+        """`env`: an already built batched env (e.g. a user's own task) instead of `cfg.task`'s."""
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.log = log or (lambda msg: None)
+        torch.manual_seed(cfg.run.seed)  # model initialization
+        self.env = env = env if env is not None else make_train_env(cfg)
+        self.device = env.device
+        self.model = cfg.ppo.build_model(env.obs_dim, env.action_dim).to(self.device)
+        self.ppo = PPO(self.model, cfg.ppo)
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed + 1)
+        task = env.task
+        self.wait = WaitSchedule(cfg.wait, task.action_groups, env.action_dim, task.passive_actions(), self.device)
+        self.storage = RolloutStorage(cfg.ppo.horizon, env.num_envs, env.obs_dim, env.action_dim, self.device)
+        n, g = env.num_envs, len(task.action_groups)
+        self.reached = torch.zeros((n, g), dtype=torch.bool, device=self.device)
+        self.subgoal: torch.Tensor | None = None
+        self.iteration = 0
+        self.env_steps = 0
+        self.elapsed_s = 0.0
+        self.history: list[dict] = []
+        self.recent_success: deque[bool] = deque(maxlen=cfg.run.success_window)
+        self.obs = env.reset()
+        self._writer_enabled = writer
+        self.writer = None
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {"config": self.cfg.to_dict(), "task": self.cfg.task, "iteration": self.iteration,
+                "env_steps": self.env_steps, "elapsed_s": self.elapsed_s, "model": self.model.state_dict(),
+                "optimizer": self.ppo.optimizer.state_dict(), "lr": self.ppo.lr,
+                "generator": self.generator.get_state(), "rng": checkpoint.rng_state(),
+                "wait": self.wait.state_dict(), "env": self.env.state_dict(), "obs": self.obs.clone(),
+                "reached": self.reached.clone(), "subgoal": None if self.subgoal is None else self.subgoal.clone(),
+                "recent_success": list(self.recent_success), "history": self.history,
+                "model_spec": {"obs_dim": self.env.obs_dim, "action_dim": self.env.action_dim}}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.model.load_state_dict(d["model"])
+        self.ppo.optimizer.load_state_dict(d["optimizer"])
+        self.ppo.lr = d["lr"]
+        self.generator.set_state(d["generator"])
+        checkpoint.set_rng_state(d["rng"])
+        self.wait.load_state_dict(d["wait"])
+        self.env.load_state_dict(d["env"])
+        self.obs = d["obs"].clone()
+        self.reached = d["reached"].clone()
+        self.subgoal = None if d["subgoal"] is None else d["subgoal"].clone()
+        self.recent_success.clear()
+        self.recent_success.extend(d["recent_success"])
+        self.history = list(d["history"])
+        self.iteration, self.env_steps, self.elapsed_s = d["iteration"], d["env_steps"], d["elapsed_s"]
+
+    def save(self, name: str = "latest") -> Path:
+        path = checkpoint.save(self.run_dir / "checkpoints" / f"{name}.pt", self.state_dict())
+        return path
+
+    # -- rollout ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def rollout(self) -> dict:
+        cfg, env, model, st = self.cfg.ppo, self.env, self.model, self.storage
+        st.clear()
+        n = env.num_envs
+        term_sums: dict[str, torch.Tensor] = {}
+        episodes = {"return": [], "length": [], "success": [], "reached": [], "failure": []}
+        sim_s = 0.0
+        obs = self.obs
+        log_std = model.log_std.expand(n, -1)
+        std = log_std.exp()
+        for _ in range(cfg.horizon):
+            act_mask, loss_mask = self.wait.masks(self.subgoal, n)
+            mu, value_n = model.heads(obs)
+            value = model.value_norm.denormalize(value_n.unsqueeze(-1)).squeeze(-1)
+            actions = mu + std * torch.randn(mu.shape, generator=self.generator, device=self.device)
+            log_prob = gaussian_log_prob(actions, mu, log_std, loss_mask)
+            t0 = time.perf_counter()
+            next_obs, reward, terminated, truncated, info = env.step(actions * act_mask)
+            sim_s += time.perf_counter() - t0
+            reward = reward * cfg.reward_scale
+            done = info["done"]
+            if "final_obs" in info and bool(truncated.any()):
+                # time-out bootstrap: a truncated episode would have continued
+                reward = reward + cfg.gamma * model.value(info["final_obs"]) * truncated
+            st.add(obs=obs, actions=actions, loss_mask=loss_mask, log_prob=log_prob, mu=mu, values=value,
+                   rewards=reward, dones=done)
+            for k, v in info["reward_terms"].items():
+                term_sums[k] = term_sums[k] + v.sum() if k in term_sums else v.sum()
+            sub = info.get("subgoal")
+            if sub is not None:
+                self.reached |= sub
+            if "episode" in info:
+                ep, ids = info["episode"], info["episode"]["env_ids"]
+                episodes["return"].append(ep["return"])
+                episodes["length"].append(ep["length"])
+                episodes["success"].append(ep["success"])
+                episodes["reached"].append(self.reached[ids].clone())
+                fails = [v[ids] for k, v in info.items() if k.startswith("failure/")]
+                episodes["failure"].append(torch.stack(fails, 1) if fails else torch.zeros((len(ids), 0)))
+                self.reached[ids] = False
+            self.subgoal = None if sub is None else sub & ~done.unsqueeze(-1)
+            obs = next_obs
+        self.obs = obs
+        last_values = model.value(obs)
+        ep = {k: torch.cat(v) for k, v in episodes.items() if v}
+        steps = cfg.horizon * n
+        return {"last_values": last_values, "episodes": ep, "sim_s": sim_s,
+                "terms": {k: float(v) / steps for k, v in term_sums.items()},
+                "failure_names": [k.split("/", 1)[1] for k in info if k.startswith("failure/")]}
+
+    # -- training ---------------------------------------------------------------------------
+    def _learn_threads(self) -> int:
+        from mixline.sim.cpu import default_threads
+        return self.cfg.run.learn_threads or default_threads()
+
+    def train_iteration(self) -> dict:
+        t0 = time.perf_counter()
+        torch.set_num_threads(1)  # rollouts: small tensors; the physics threads own the cores
+        ro = self.rollout()
+        t1 = time.perf_counter()
+        torch.set_num_threads(self._learn_threads())
+        adv, ret = self.ppo.returns(self.storage, ro["last_values"])
+        stats = self.ppo.update(self.storage, adv, ret, self.generator)
+        self.model.obs_norm.update(self.storage.obs)  # the next rollout and update see the new statistics
+        t2 = time.perf_counter()
+        self.iteration += 1
+        self.env_steps += self.storage.horizon * self.env.num_envs
+        self.elapsed_s += t2 - t0
+        ep = ro["episodes"]
+        record = {"iteration": self.iteration, "env_steps": self.env_steps, "elapsed_s": round(self.elapsed_s, 3),
+                  "wait/phase": self.wait.phase, "wait/phase_name": self.wait.phase_name}
+        if ep:
+            self.wait.record(ep["reached"], ep["success"])
+            self.recent_success.extend(bool(x) for x in ep["success"].tolist())
+            record.update({"rollout/episodes": int(ep["success"].numel()),
+                           "rollout/return": float(ep["return"].mean()),
+                           "rollout/length": float(ep["length"].float().mean()),
+                           "rollout/success": float(ep["success"].float().mean())})
+            for k, name in enumerate(self.env.task.action_groups):
+                record[f"rollout/subgoal_{name}"] = float(ep["reached"][:, k].float().mean())
+            for k, name in enumerate(ro["failure_names"]):
+                record[f"failure/{name}"] = float(ep["failure"][:, k].float().mean())
+        record["rollout/success_rolling"] = (sum(self.recent_success) / len(self.recent_success)
+                                             if self.recent_success else 0.0)
+        record["wait/phase_success"] = self.wait.success_rate
+        record.update({f"reward/{k}": v for k, v in ro["terms"].items()})
+        record.update(stats)
+        record["ppo/std"] = self.model.std.mean().item()
+        total = t2 - t0
+        record.update({"perf/env_steps_per_s": self.storage.horizon * self.env.num_envs / total,
+                       "perf/sim_fraction": ro["sim_s"] / total, "perf/learn_fraction": (t2 - t1) / total,
+                       "perf/iteration_s": total})
+        if self.wait.advance(self.iteration - 1):
+            self.log(f"iteration {self.iteration}: wait phase -> {self.wait.phase_name}")
+        self.history.append(record)
+        return record
+
+    def done_reason(self) -> str | None:
+        r = self.cfg.run
+        if self.iteration >= r.max_iterations:
+            return "max_iterations"
+        if r.max_minutes and self.elapsed_s >= 60 * r.max_minutes:
+            return "max_minutes"
+        final_phase = self.wait.phase == len(self.wait.phases) - 1
+        if (r.stop_success and final_phase and len(self.recent_success) >= r.success_window
+                and sum(self.recent_success) / len(self.recent_success) >= r.stop_success):
+            return "stop_success"
+        return None
+
+    def _tb(self, record: dict) -> None:
+        if not self._writer_enabled:
+            return
+        if self.writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+            self.writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.iteration)
+        for k, v in record.items():
+            if k != "iteration" and isinstance(v, (int, float)) and math.isfinite(v):
+                self.writer.add_scalar(k, v, record["env_steps"])
+
+    def train(self, progress=None) -> str:
+        """Iterate until a stop condition; checkpoints every run.checkpoint_every iterations and at
+        the end. Returns the stop reason."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=1))
+        # history.jsonl mirrors the checkpoint (a resumed run drops what came after it)
+        with open(self.run_dir / "history.jsonl", "w") as f:
+            f.writelines(json.dumps(r) + "\n" for r in self.history)
+        reason = self.done_reason()
+        try:
+            while reason is None:
+                rec = self.train_iteration()
+                self._tb(rec)
+                with open(self.run_dir / "history.jsonl", "a") as f:
+                    f.write(json.dumps(rec) + "\n")
+                if progress is not None:
+                    progress(rec)
+                if self.iteration % self.cfg.run.checkpoint_every == 0:
+                    self.save()
+                reason = self.done_reason()
+        except KeyboardInterrupt:
+            # mid-iteration state cannot be resumed exactly: the last periodic checkpoint stands
+            return "interrupted"
+        finally:
+            if self.writer is not None:
+                self.writer.flush()
+        self.save()
+        return reason
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        self.env.close()

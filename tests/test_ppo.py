@@ -1,0 +1,245 @@
+"""PPO pieces (GAE, time-out bootstrap, adaptive KL, normalizer), wait masks on the real env,
+exact checkpoint/resume, and a training run that must improve on a tiny problem."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mixline.algos.normalizer import RunningNorm
+from mixline.algos.ppo import PPOConfig, adapt_lr
+from mixline.algos.storage import gae
+from mixline.algos.wait import WaitConfig, WaitPhase, WaitSchedule
+from mixline.config import ConfigError
+from mixline.train.config import build, make_config, parse_sets
+from mixline.train.runner import OnPolicyRunner
+
+pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo appends its warnings to ./MUJOCO_LOG.TXT
+
+
+class ToyReach:
+    """2-D point reaching a target: obs (pos, target), action = velocity, reward -|pos - target|,
+    20-step episodes (time-outs), leaving the ±2 box is a failure. Batched, no physics."""
+
+    obs_dim, action_dim = 4, 2
+
+    class task:
+        action_groups = {"x": [0], "y": [1]}
+
+        @staticmethod
+        def passive_actions():
+            return None
+
+    def __init__(self, num_envs: int, seed: int = 0, episode_length: int = 20):
+        self.num_envs, self.device, self.episode_length = num_envs, torch.device("cpu"), episode_length
+        self.generator = torch.Generator().manual_seed(seed)
+        self.t = torch.zeros(num_envs, dtype=torch.long)
+        self.ret = torch.zeros(num_envs)
+        self.infos = []
+
+    def _sample(self, n):
+        return torch.rand((n, 4), generator=self.generator) * 2 - 1
+
+    def reset(self):
+        self.s = self._sample(self.num_envs)
+        self.t.zero_()
+        self.ret.zero_()
+        return self.s.clone()
+
+    def step(self, a):
+        a = a.clamp(-1, 1)
+        self.s[:, :2] += 0.2 * a
+        d = torch.linalg.vector_norm(self.s[:, :2] - self.s[:, 2:], dim=1)
+        reward = -d
+        self.t += 1
+        self.ret += reward
+        terminated = (self.s[:, :2].abs() > 2).any(1)
+        truncated = (self.t >= self.episode_length) & ~terminated
+        done = terminated | truncated
+        info = {"reward_terms": {"distance": reward}, "done": done}
+        obs = self.s.clone()
+        if bool(done.any()):
+            ids = torch.nonzero(done).squeeze(1)
+            info["final_obs"] = obs.clone()
+            info["episode"] = {"return": self.ret[ids].clone(), "length": self.t[ids].clone(), "env_ids": ids,
+                               "success": torch.zeros(len(ids), dtype=torch.bool)}
+            self.s[ids] = self._sample(len(ids))
+            self.t[ids] = 0
+            self.ret[ids] = 0
+            obs[ids] = self.s[ids]
+        self.infos.append(info)
+        return obs, reward, terminated, truncated, info
+
+    def state_dict(self):
+        return {"s": self.s.clone(), "t": self.t.clone(), "ret": self.ret.clone(), "g": self.generator.get_state()}
+
+    def load_state_dict(self, d):
+        self.s, self.t, self.ret = d["s"].clone(), d["t"].clone(), d["ret"].clone()
+        self.generator.set_state(d["g"])
+
+    def close(self):
+        pass
+
+
+def _toy_cfg(**run):
+    return build("toy/reach", {"run": {"num_envs": 32, "max_iterations": 40, "seed": 0, **run},
+                               "ppo": {"hidden": [32, 32], "horizon": 16, "epochs": 4, "minibatches": 2,
+                                       "lr": 3e-3, "reward_scale": 0.1}})
+
+
+# -- GAE and the time-out bootstrap --------------------------------------------------------------
+def test_gae_matches_a_hand_computed_example():
+    rewards = torch.tensor([[1.0], [2.0], [3.0]])
+    values = torch.tensor([[0.5], [1.0], [1.5]])
+    dones = torch.tensor([[False], [True], [False]])  # the episode ends after step 1
+    adv, ret = gae(rewards, values, dones, torch.tensor([2.0]), gamma=0.9, lam=0.8)
+    # t=2: 3 + 0.9*2.0 - 1.5 = 3.3; t=1 (episode end): 2 - 1.0 = 1.0; t=0: 1 + 0.9*1.0 - 0.5 + 0.72*1.0
+    assert torch.allclose(adv[:, 0], torch.tensor([2.12, 1.0, 3.3]))
+    assert torch.allclose(ret[:, 0], torch.tensor([2.62, 2.0, 4.8]))
+
+
+def test_truncated_steps_bootstrap_from_the_final_observation(tmp_path):
+    cfg = _toy_cfg()
+    env = ToyReach(4, episode_length=5)
+    runner = OnPolicyRunner(cfg, tmp_path / "run", env=env, writer=False)
+    runner.rollout()
+    st = runner.storage
+    gamma, scale = cfg.ppo.gamma, cfg.ppo.reward_scale
+    checked = 0
+    for t, info in enumerate(env.infos):
+        raw = info["reward_terms"]["distance"] * scale
+        if "final_obs" not in info:
+            assert torch.allclose(st.rewards[t], raw)
+            continue
+        with torch.no_grad():
+            boot = gamma * runner.model.value(info["final_obs"])
+        truncated = info["episode"]["length"] == env.episode_length
+        ids = info["episode"]["env_ids"]
+        expect = raw.clone()
+        expect[ids[truncated]] += boot[ids[truncated]]
+        assert torch.allclose(st.rewards[t], expect, atol=1e-6)
+        checked += int(truncated.sum())
+    assert checked >= 4  # 5-step episodes: every env timed out at least once in 16 steps
+
+
+# -- learning-rate rule and normalizer -------------------------------------------------------------
+def test_adaptive_kl_rule():
+    cfg = PPOConfig(kl_target=0.01, lr_min=1e-5, lr_max=1e-2)
+    assert adapt_lr(1e-3, 0.03, cfg) == pytest.approx(1e-3 / 1.5)  # above 2 KL*
+    assert adapt_lr(1e-3, 0.004, cfg) == pytest.approx(1.5e-3)  # below KL*/2
+    assert adapt_lr(1e-3, 0.01, cfg) == 1e-3  # in between: unchanged
+    assert adapt_lr(1e-2, 0.0, cfg) == 1e-2 and adapt_lr(1e-5, 1.0, cfg) == 1e-5  # bounds
+
+
+def test_running_norm_matches_batch_moments():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1000, 3, generator=g, dtype=torch.float64) * torch.tensor([1.0, 5.0, 0.1]) + 2
+    norm = RunningNorm(3, clip=math.inf)
+    for chunk in x.split(137):
+        norm.update(chunk)
+    assert torch.allclose(norm.mean, x.mean(0)) and torch.allclose(norm.var, x.var(0, unbiased=False))
+    assert torch.allclose(norm.denormalize(norm(x)), x)
+
+
+# -- wait training ---------------------------------------------------------------------------------
+def test_locked_arm_keeps_its_joints_while_the_other_moves():
+    from mixline.envs.registry import make_env
+    env = make_env("coffee/grasp_lift", num_envs=4, seed=0, num_threads=1)
+    cfg = WaitConfig(phases=(WaitPhase("spoon", ("spoon_arm",)), WaitPhase("both", ("spoon_arm", "cup_arm"))))
+    wait = WaitSchedule(cfg, env.task.action_groups, env.action_dim, env.task.passive_actions(), env.device)
+    env.reset()
+    cup, spoon = env.task.action_groups["cup_arm"], env.task.action_groups["spoon_arm"]
+    q0 = env.backend.qpos[:, env.task.q_adr].clone()
+    targets0 = env.task.targets.clone()
+    g = torch.Generator().manual_seed(1)
+    for _ in range(30):
+        act, loss = wait.masks(None, 4)
+        assert bool((loss[:, cup] == 0).all()) and bool((loss[:, spoon] == 1).all())
+        env.step((torch.rand((4, 18), generator=g) * 2 - 1) * act)
+    q = env.backend.qpos[:, env.task.q_adr]
+    assert torch.equal(env.task.targets[:, cup], targets0[:, cup])
+    assert (q[:, cup] - q0[:, cup]).abs().max() < 2e-3  # only servo settling
+    assert (q[:, spoon[:7]] - q0[:, spoon[:7]]).abs().max() > 0.1
+    env.close()
+
+
+def test_hold_rule_freezes_the_arm_that_reached_its_subgoal():
+    groups = {"a": [0, 1], "b": [2, 3]}
+    passive = torch.tensor([False, True, False, False])  # e.g. an auto gripper dim
+    wait = WaitSchedule(WaitConfig(), groups, 4, passive, "cpu")
+    sub = torch.tensor([[True, False], [True, True], [False, False]])
+    act, loss = wait.masks(sub, 3)
+    assert act.tolist() == [[0, 0, 1, 1], [1, 1, 1, 1], [1, 1, 1, 1]]
+    assert loss.tolist() == [[0, 0, 1, 1], [1, 0, 1, 1], [1, 0, 1, 1]]
+    off = WaitSchedule(WaitConfig(mode="off", phases=(WaitPhase("a", ("a",)),)), groups, 4, None, "cpu")
+    act, _ = off.masks(sub, 3)
+    assert bool((act == 1).all())  # ablation: every arm always acts, no phases
+
+
+def test_phase_advances_on_success_rate_or_budget():
+    groups = {"a": [0], "b": [1]}
+    cfg = WaitConfig(phases=(WaitPhase("a", ("a",), advance_success=0.5, max_iterations=100),
+                             WaitPhase("b", ("b",), max_iterations=3), WaitPhase("ab", ("a", "b"))), window=4)
+    w = WaitSchedule(cfg, groups, 2, None, "cpu")
+    reached = torch.tensor([[True, False], [False, False], [True, True]])
+    w.record(reached, torch.zeros(3, dtype=torch.bool))
+    assert not w.advance(0)  # 3 < window episodes
+    w.record(reached[:1], torch.zeros(1, dtype=torch.bool))
+    assert w.success_rate == 0.75 and w.advance(1) and w.phase_name == "b"
+    assert not w.advance(2) and not w.advance(3) and w.advance(4)  # budget of 3 iterations from 2
+    assert w.phase_name == "ab" and not w.advance(100)  # the last phase never ends
+
+
+def test_bad_wait_and_train_config_is_rejected():
+    with pytest.raises(ConfigError, match="unknown arm"):
+        WaitSchedule(WaitConfig(phases=(WaitPhase("x", ("left_arm",)),)), {"a": [0]}, 1, None, "cpu")
+    with pytest.raises(ConfigError, match="ppo.lr"):
+        make_config("coffee/grasp_lift", "smoke", ["ppo.lr=-1"])
+    with pytest.raises(ConfigError, match="did you mean 'horizon'"):
+        make_config("coffee/grasp_lift", "smoke", ["ppo.horizn=8"])
+    with pytest.raises(ConfigError, match="unknown section"):
+        parse_sets(["algo.lr=1"])
+    with pytest.raises(ConfigError, match="unknown preset"):
+        make_config("coffee/grasp_lift", "laptop")
+    assert parse_sets(["wait=off", "ppo.hidden=[8,8]"]) == {"wait": {"mode": "off"}, "ppo": {"hidden": [8, 8]}}
+
+
+# -- checkpoints and learning ------------------------------------------------------------------------
+def _comparable(rec: dict) -> dict:
+    return {k: v for k, v in rec.items() if not k.startswith("perf/") and k != "elapsed_s"}
+
+
+def test_resume_continues_bit_for_bit(tmp_path):
+    cfg = make_config("coffee/grasp_lift", "smoke", ["run.num_envs=4", "run.max_iterations=4",
+                                                      "ppo.horizon=8", "run.checkpoint_every=2"])
+    straight = OnPolicyRunner(cfg, tmp_path / "a", writer=False)
+    straight.train()
+    first = OnPolicyRunner(cfg, tmp_path / "b", writer=False)
+    for _ in range(2):
+        first.train_iteration()
+    first.save()
+    first.close()
+    from mixline.train import checkpoint
+    resumed = OnPolicyRunner(cfg, tmp_path / "b", writer=False)
+    resumed.load_state_dict(checkpoint.load(tmp_path / "b"))
+    resumed.train()
+    for k, v in straight.model.state_dict().items():
+        assert torch.equal(v, resumed.model.state_dict()[k]), k
+    assert [_comparable(r) for r in straight.history] == [_comparable(r) for r in resumed.history]
+    assert torch.equal(straight.obs, resumed.obs)
+    straight.close()
+    resumed.close()
+
+
+def test_ppo_improves_the_return_on_a_tiny_problem(tmp_path):
+    runner = OnPolicyRunner(_toy_cfg(), tmp_path / "toy", env=ToyReach(32), writer=False)
+    runner.train()
+    returns = [r["rollout/return"] for r in runner.history if "rollout/return" in r]
+    first, last = sum(returns[:3]) / 3, sum(returns[-3:]) / 3
+    assert last > first + 0.4 * abs(first), (first, last)  # e.g. about -14 -> about -6

@@ -1,0 +1,103 @@
+"""`mixline train` / `mixline eval` / `mixline bench ppo` end to end on the smoke preset."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from mixline.cli import main
+
+pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("train") / "run"
+    rc = main(["train", "--task", "coffee/grasp_lift", "--preset", "smoke", "--run-dir", str(run_dir), "--quiet",
+               "--set", "run.num_envs=4", "--set", "run.max_iterations=3", "--set", "ppo.horizon=8"])
+    assert rc == 0
+    return run_dir
+
+
+def test_train_writes_checkpoint_logs_and_policy(smoke_run, capsys):
+    for name in ("config.json", "history.jsonl", "checkpoints/latest.pt", "policy.pt"):
+        assert (smoke_run / name).is_file(), name
+    assert any((smoke_run / "tb").iterdir())  # TensorBoard events
+    hist = [json.loads(line) for line in (smoke_run / "history.jsonl").read_text().splitlines()]
+    assert [h["iteration"] for h in hist] == [1, 2, 3]
+    for key in ("reward/distance", "loss/value", "ppo/kl", "lr", "perf/env_steps_per_s", "wait/phase",
+                "rollout/success_rolling"):
+        assert key in hist[-1], key
+    assert hist[0]["wait/phase_name"] == "spoon" and hist[-1]["wait/phase_name"] == "both"  # budget of 2
+
+
+def test_resume_extends_a_finished_run(smoke_run, capsys):
+    rc = main(["train", "--run-dir", str(smoke_run), "--resume", "--quiet", "--set", "run.max_iterations=4"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["iterations"] == 4
+    hist = (smoke_run / "history.jsonl").read_text().splitlines()
+    assert [json.loads(h)["iteration"] for h in hist] == [1, 2, 3, 4]
+
+
+def test_train_refuses_bad_requests(smoke_run, tmp_path, capsys):
+    assert main(["train", "--preset", "smoke", "--run-dir", str(smoke_run), "--quiet"]) == 2
+    assert "already holds a checkpoint" in capsys.readouterr().err
+    assert main(["train", "--task", "coffee/insert", "--preset", "smoke", "--run-dir", str(tmp_path / "x")]) == 2
+    assert "env.state_bank" in capsys.readouterr().err
+    assert main(["train", "--run-dir", str(smoke_run), "--resume", "--set", "ppo.lr=1"]) == 2
+    assert "can only change" in capsys.readouterr().err
+    assert main(["train", "--preset", "smoke", "--set", "env.gripper=magnetic", "--run-dir", str(tmp_path / "y")]) == 2
+    assert "gripper" in capsys.readouterr().err
+
+
+def test_eval_reports_and_exports(smoke_run, tmp_path, capsys):
+    rc = main(["eval", str(smoke_run), "--episodes", "4", "--num-envs", "2", "--seed", "5", "--json", "--quiet",
+               "--export", str(tmp_path / "export"), "--set", "env.episode_length=30"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["episodes"] == 4 and 0 <= res["success_rate"] <= 1 and len(res["success_ci95"]) == 2
+    assert res["episode_length"] == 30 and res["mean_episode_length"] <= 30
+    assert "distance" in res["reward_term_means"] and "mean_return" in res
+    assert res["env_config"]["gripper"] == "auto"  # the env config it was trained with
+    # the TorchScript file runs without mixline's classes and matches the model's mean action
+    scripted = torch.jit.load(res["export"]["torchscript"])
+    from mixline.train.export import load_policy
+    policy, _, _ = load_policy(smoke_run)
+    obs = torch.randn(5, 74)
+    assert torch.allclose(scripted(obs), policy(obs), atol=1e-6)
+    assert bool((scripted(obs * 100).abs() <= 1).all())
+    onnx = pytest.importorskip("onnx")
+    model = onnx.load(res["export"]["onnx"])
+    onnx.checker.check_model(model)
+    assert [i.name for i in model.graph.input] == ["obs"] and [o.name for o in model.graph.output] == ["action"]
+
+
+def test_eval_rejects_missing_checkpoint(tmp_path, capsys):
+    assert main(["eval", str(tmp_path / "nope.pt")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_bench_ppo_json(capsys):
+    rc = main(["bench", "ppo", "--preset", "smoke", "--threads", "1", "--repeats", "1", "--train-iterations", "2",
+               "--set", "run.num_envs=4", "--json", "--quiet"])
+    assert rc == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["update"][0]["threads"] == 1 and r["update"][0]["samples_per_s"] > 0
+    t = r["training"]
+    assert 0 < t["sim_fraction"] < 1 and 0 < t["learn_fraction"] < 1
+    assert abs(t["sim_fraction"] + t["learn_fraction"] + t["other_fraction"] - 1) < 1e-3
+
+
+def test_report_curves_draws_a_png(smoke_run, tmp_path, capsys):
+    out = tmp_path / "curves.png"
+    assert main(["report", "curves", f"smoke={smoke_run}", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    assert main(["report", "curves", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    assert "no training history" in capsys.readouterr().err
