@@ -206,6 +206,14 @@ def test_insert_terms_grow_over_and_into_the_cup(st, cfg):
     assert f(R.cup_upright(st)) == pytest.approx(1.0, abs=1e-6)
 
 
+def test_insert_approach_slopes_from_afar_to_the_entry_point(st, cfg):
+    entry = st.cup_rim + cfg.insert_entry_height * st.cup_up
+    vals = [f(R.insert_approach(st.replace(spoon_tip=entry + torch.tensor([[0.0, d, 0.0]], dtype=entry.dtype)), cfg))
+            for d in (0.6, 0.4, 0.2, 0.05, 0.0)]
+    assert increasing(vals) and vals[-1] == pytest.approx(1.0)
+    assert vals[1] - vals[0] > 0.05  # a usable slope where insert_xy is flat
+
+
 def test_held_counts_objects_in_both_fingers(st):
     c = torch.ones(1, 2, 2, dtype=torch.bool)
     assert f(R.held(st.replace(finger_contact=c))) == 2

@@ -60,6 +60,9 @@ class CoffeeConfig:
     w_finger: float = 5.0
     w_lift: float = 4.0
     w_held: float = 1.0  # stages 2 and 3
+    insert_approach_scale: float = 0.3  # m: tanh length scale of insert_approach
+    insert_entry_height: float = 0.03  # m above the rim, on the cup axis: where insert_approach aims the tip
+    w_insert_approach: float = 4.0
     w_insert_xy: float = 3.0
     w_insert_align: float = 1.0
     w_insert_depth: float = 4.0
@@ -89,6 +92,8 @@ class CoffeeConfig:
         require(self.insert_target_depth > 0,
                 f"config key 'insert_target_depth' must be > 0, got {self.insert_target_depth}")
         require(self.stage_bonus >= 0, f"config key 'stage_bonus' must be >= 0, got {self.stage_bonus}")
+        require(self.insert_approach_scale > 0,
+                f"config key 'insert_approach_scale' must be > 0, got {self.insert_approach_scale}")
         require(self.reach_scale > 0, f"config key 'reach_scale' must be > 0, got {self.reach_scale}")
         require(self.stir_max_force > 0, f"config key 'stir_max_force' must be > 0, got {self.stir_max_force}")
         for key in self.__dataclass_fields__:

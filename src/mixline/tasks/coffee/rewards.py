@@ -176,6 +176,15 @@ def _radial(st: CoffeeState) -> torch.Tensor:
     return torch.linalg.vector_norm(st.tip_local[:, :2], dim=1)
 
 
+def insert_approach(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """1 - tanh(e / insert_approach_scale), e = distance from the spoon tip to the cup's entry point
+    (on the cup axis, insert_entry_height above the rim): a slope over the whole transport. At the
+    stage-2 start (objects lifted apart, tip ~0.6 m from the cup axis) insert_xy is flat (~0.002)."""
+    entry = st.cup_rim + cfg.insert_entry_height * st.cup_up
+    e = torch.linalg.vector_norm(st.spoon_tip - entry, dim=-1)
+    return 1.0 - torch.tanh(e / cfg.insert_approach_scale)
+
+
 def insert_xy(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     """1/(1+(ρ/R)²): ρ = horizontal distance of the spoon tip from the cup axis, R the inner radius
     (scaled to the cup: a kernel in metres would be flat over the whole workspace)."""
@@ -261,7 +270,7 @@ class Term(NamedTuple):
 TERMS: dict[str, Term] = {
     "distance": Term(distance, 0, 6), "reach": Term(reach, 0, 2), "rotation": Term(rotation, -2, 2), "around": Term(around_term, 0, 3),
     "finger": Term(finger, 0, 2), "lift": Term(lift, 0, 2),
-    "held": Term(held, 0, 2), "insert_xy": Term(insert_xy, 0, 1), "insert_align": Term(insert_align, 0, 1),
+    "held": Term(held, 0, 2), "insert_approach": Term(insert_approach, 0, 1), "insert_xy": Term(insert_xy, 0, 1), "insert_align": Term(insert_align, 0, 1),
     "insert_depth": Term(insert_depth, 0, 1), "cup_upright": Term(cup_upright, 0, 1),
     "stir_inside": Term(stir_inside, 0, 1), "stir_progress": Term(stir_progress, -STIR_SPEED_CLIP, STIR_SPEED_CLIP),
     "stir_force": Term(stir_force, 0, FORCE_EXCESS_CLIP), "cup_still": Term(cup_still, 0, CUP_SPEED_CLIP),
@@ -270,7 +279,7 @@ TERMS: dict[str, Term] = {
 }
 STAGE_TERMS = (
     ("distance", "reach", "rotation", "around", "finger", "lift"),
-    ("held", "insert_xy", "insert_align", "insert_depth", "cup_upright"),
+    ("held", "insert_approach", "insert_xy", "insert_align", "insert_depth", "cup_upright"),
     ("held", "stir_inside", "stir_progress", "stir_force", "cup_still", "cup_upright"),
 )
 COMMON_TERMS = ("action", "collision", "fall", "cup_tilt")
