@@ -26,7 +26,7 @@ def smoke_run(tmp_path_factory):
 
 
 def test_train_writes_checkpoint_logs_and_policy(smoke_run, capsys):
-    for name in ("config.json", "history.jsonl", "checkpoints/latest.pt", "policy.pt"):
+    for name in ("config.json", "history.jsonl", "checkpoints/latest.pt", "policy.pt", "policy_checkpoint.pt"):
         assert (smoke_run / name).is_file(), name
     assert any((smoke_run / "tb").iterdir())  # TensorBoard events
     hist = [json.loads(line) for line in (smoke_run / "history.jsonl").read_text().splitlines()]
@@ -77,6 +77,19 @@ def test_eval_reports_and_exports(smoke_run, tmp_path, capsys):
     model = onnx.load(res["export"]["onnx"])
     onnx.checker.check_model(model)
     assert [i.name for i in model.graph.input] == ["obs"] and [o.name for o in model.graph.output] == ["action"]
+
+
+def test_slim_policy_checkpoint_evaluates_like_the_training_one(smoke_run, capsys):
+    args = ["--episodes", "2", "--num-envs", "2", "--seed", "3", "--json", "--quiet", "--set", "env.episode_length=20"]
+    assert main(["eval", str(smoke_run / "checkpoints" / "latest.pt"), *args]) == 0
+    full = json.loads(capsys.readouterr().out)
+    assert main(["eval", str(smoke_run / "policy_checkpoint.pt"), *args]) == 0
+    slim = json.loads(capsys.readouterr().out)
+    assert (smoke_run / "policy_checkpoint.pt").stat().st_size < (smoke_run / "checkpoints" / "latest.pt").stat().st_size
+    for key in ("successes", "mean_return", "mean_episode_length", "reward_term_means"):
+        assert slim[key] == full[key], key
+    # resuming needs the full training state
+    assert main(["train", "--run-dir", str(smoke_run / "policy_checkpoint.pt"), "--resume", "--quiet"]) == 2
 
 
 def test_eval_rejects_missing_checkpoint(tmp_path, capsys):

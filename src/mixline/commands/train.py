@@ -112,6 +112,7 @@ def run(args) -> int:
         if bar is not None:
             bar.close()
         runner.close()
+    checkpoint.save_policy(run_dir / "policy_checkpoint.pt", runner.state_dict())
     policy = DeterministicPolicy(runner.model.cpu()).eval()
     torch.set_num_threads(1)
     export_torchscript(policy, run_dir / "policy.pt")
@@ -120,6 +121,7 @@ def run(args) -> int:
                "env_steps": runner.env_steps, "wall_clock_s": round(runner.elapsed_s, 1),
                "rolling_success": runner.history[-1]["rollout/success_rolling"] if runner.history else 0.0,
                "wait_phase": runner.wait.phase_name, "policy": str(run_dir / "policy.pt"),
+               "policy_checkpoint": str(run_dir / "policy_checkpoint.pt"),
                "onnx": str(onnx) if onnx else None}
     print(json.dumps(summary))
     return 0 if reason != "interrupted" else 130

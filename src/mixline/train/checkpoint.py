@@ -7,9 +7,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mixline.config import ConfigError
 from mixline.data.atomic import atomic_path
 
 FORMAT = "mixline-train-v1"
+POLICY_FORMAT = "mixline-policy-v1"  # a slim checkpoint: what evaluation and export need, no training state
+POLICY_KEYS = ("config", "task", "iteration", "env_steps", "elapsed_s", "model", "model_spec", "wait")
 
 
 def rng_state() -> dict:
@@ -28,7 +31,17 @@ def save(path, payload: dict) -> Path:
     return Path(path)
 
 
-def load(path) -> dict:
+def save_policy(path, payload: dict) -> Path:
+    """The slim policy checkpoint of a training checkpoint's payload (for shipping under checkpoints/)."""
+    slim = {k: payload[k] for k in POLICY_KEYS}
+    slim["wait"] = {**slim["wait"], "recent": []}
+    with atomic_path(path) as tmp:
+        torch.save({"format": POLICY_FORMAT, **slim}, tmp)
+    return Path(path)
+
+
+def load(path, policy_ok: bool = False) -> dict:
+    """A training checkpoint (file or run folder); with `policy_ok`, a slim policy checkpoint too."""
     path = Path(path)
     if path.is_dir():
         path = path / "checkpoints" / "latest.pt"
@@ -37,8 +50,10 @@ def load(path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:  # truncated or foreign files
-        raise ValueError(f"checkpoint {path} cannot be read: {err}") from err
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a mixline training checkpoint (format {FORMAT})")
+        raise ConfigError(f"checkpoint {path} cannot be read: {err}") from err
+    formats = (FORMAT, POLICY_FORMAT) if policy_ok else (FORMAT,)
+    if not isinstance(ckpt, dict) or ckpt.get("format") not in formats:
+        what = "a mixline training or policy checkpoint" if policy_ok else "a mixline training checkpoint"
+        raise ConfigError(f"{path} is not {what} (format {' or '.join(formats)})")
     ckpt["path"] = str(path)
     return ckpt

@@ -34,7 +34,7 @@ def load_model(ckpt: dict):
 
 
 def load_policy(path) -> tuple[DeterministicPolicy, TrainConfig, dict]:
-    ckpt = checkpoint.load(path)
+    ckpt = checkpoint.load(path, policy_ok=True)
     model, cfg = load_model(ckpt)
     return DeterministicPolicy(model).eval(), cfg, ckpt
 
