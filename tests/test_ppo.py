@@ -243,3 +243,19 @@ def test_ppo_improves_the_return_on_a_tiny_problem(tmp_path):
     returns = [r["rollout/return"] for r in runner.history if "rollout/return" in r]
     first, last = sum(returns[:3]) / 3, sum(returns[-3:]) / 3
     assert last > first + 0.4 * abs(first), (first, last)  # e.g. about -14 -> about -6
+
+
+def test_per_arm_actors_leave_a_locked_arm_untouched(tmp_path):
+    cfg = build("toy/reach", {"run": {"num_envs": 16, "max_iterations": 2},
+                              "ppo": {"hidden": [16], "horizon": 8, "epochs": 2, "minibatches": 2, "shared": False,
+                                      "actor_per_arm": True},
+                              "wait": {"phases": [{"name": "x", "learn": ["x"]}, {"name": "xy", "learn": ["x", "y"]}]}})
+    runner = OnPolicyRunner(cfg, tmp_path / "pa", env=ToyReach(16), writer=False)
+    before = [[p.detach().clone() for p in a.parameters()] for a in runner.model.actors]
+    runner.train()
+    after = [list(a.parameters()) for a in runner.model.actors]
+    assert any(not torch.equal(b, a) for b, a in zip(before[0], after[0]))  # the learning arm moved
+    assert all(torch.equal(b, a) for b, a in zip(before[1], after[1]))  # the locked arm did not
+    obs = torch.randn(3, 4)
+    mu = runner.model(obs)
+    assert mu.shape == (3, 2) and torch.allclose(mu[:, 1:], runner.model.actors[1](runner.model.obs_norm(obs)))

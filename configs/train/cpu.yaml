@@ -2,14 +2,14 @@
 # a 32-step horizon gives an update every ~0.5 s; 4 minibatches x 5 epochs.
 defaults:
   run: {num_envs: 64, max_iterations: 20000, max_minutes: 88, checkpoint_every: 25, stop_success: 0.95}
-  ppo: {horizon: 32, epochs: 5, minibatches: 4, shared: false, init_log_std: -1.0, lr_schedule: fixed, lr: 3.0e-4}
+  ppo: {horizon: 32, epochs: 5, minibatches: 4, shared: false, actor_per_arm: true, init_log_std: -1.0, lr_schedule: fixed, lr: 3.0e-4}
   env: {gripper: auto}
 tasks:
   coffee/grasp_lift:
     wait:
       phases:
         - {name: spoon, learn: [spoon_arm], advance_success: 0.8, max_iterations: 1500}
-        - {name: cup, learn: [cup_arm], advance_success: 0.8, max_iterations: 1500}
+        - {name: cup, learn: [cup_arm], advance_success: 0.8, max_iterations: 2500}
         - {name: both, learn: [spoon_arm, cup_arm]}
   coffee/insert: {wait: {phases: []}}
   coffee/stir: {wait: {phases: []}}

@@ -26,10 +26,22 @@ def mlp(sizes: list[int], activation: str, out_dim: int | None = None) -> nn.Seq
 
 
 class ActorCritic(nn.Module):
+    """`groups` (separate networks only): one actor MLP per action group (arm), each seeing the whole
+    observation and producing its group's columns. An arm whose dims are masked out of the loss
+    (locked by wait training) then gets no gradient at all, so training one arm cannot overwrite
+    what another has learned (with one actor MLP for all 18 actions it does: measured in
+    docs/RESULTS.md)."""
+
     def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], activation: str = "elu",
-                 shared: bool = True, init_log_std: float = 0.0, obs_clip: float = 5.0):
+                 shared: bool = True, init_log_std: float = 0.0, obs_clip: float = 5.0,
+                 groups: list[list[int]] | None = None):
         super().__init__()
         self.obs_dim, self.action_dim, self.shared = obs_dim, action_dim, shared
+        if groups is not None and shared:
+            raise ValueError("per-arm actors need separate actor and critic networks (shared: false)")
+        if groups is not None and sorted(c for g in groups for c in g) != list(range(action_dim)):
+            raise ValueError(f"action groups {groups} must partition the {action_dim} action columns")
+        self.groups = groups
         self.obs_norm = RunningNorm(obs_dim, clip=obs_clip)
         self.value_norm = RunningNorm(1, clip=math.inf)
         sizes = [obs_dim, *hidden]
@@ -37,6 +49,11 @@ class ActorCritic(nn.Module):
             self.trunk = mlp(sizes, activation)
             self.mu = nn.Linear(hidden[-1], action_dim)
             self.v = nn.Linear(hidden[-1], 1)
+        elif groups is not None:
+            self.actors = nn.ModuleList(mlp(sizes, activation, len(g)) for g in groups)
+            order = torch.tensor([c for g in groups for c in g])
+            self.register_buffer("column_of", torch.argsort(order), persistent=False)  # concat -> columns
+            self.critic = mlp(sizes, activation, 1)
         else:
             self.actor = mlp(sizes, activation, action_dim)
             self.critic = mlp(sizes, activation, 1)
@@ -45,7 +62,12 @@ class ActorCritic(nn.Module):
 
     def _init_heads(self) -> None:
         # Small output layers: initial means near 0 and values near 0 (normalized).
-        for layer in (self.mu, self.v) if self.shared else (self.actor[-1], self.critic[-1]):
+        if self.shared:
+            layers = (self.mu, self.v)
+        else:
+            actors = list(self.actors) if self.groups is not None else [self.actor]
+            layers = tuple(a[-1] for a in actors) + (self.critic[-1],)
+        for layer in layers:
             nn.init.orthogonal_(layer.weight, gain=0.01)
             nn.init.zeros_(layer.bias)
 
@@ -55,11 +77,16 @@ class ActorCritic(nn.Module):
         if self.shared:
             h = self.trunk(x)
             return self.mu(h), self.v(h).squeeze(-1)
-        return self.actor(x), self.critic(x).squeeze(-1)
+        return self._actor(x), self.critic(x).squeeze(-1)
+
+    def _actor(self, x: torch.Tensor) -> torch.Tensor:
+        if self.groups is None:
+            return self.actor(x)
+        return torch.cat([a(x) for a in self.actors], -1).index_select(-1, self.column_of)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         x = self.obs_norm(obs)
-        return self.mu(self.trunk(x)) if self.shared else self.actor(x)
+        return self.mu(self.trunk(x)) if self.shared else self._actor(x)
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """Value in reward units (denormalized)."""

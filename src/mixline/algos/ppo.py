@@ -24,6 +24,7 @@ class PPOConfig:
     hidden: tuple[int, ...] = (256, 128, 64)
     activation: Literal["elu", "relu", "tanh", "silu"] = "elu"
     shared: bool = True
+    actor_per_arm: bool = False  # one actor MLP per action group (needs shared: false); see ActorCritic
     init_log_std: float = 0.0
     # rollout and loss
     horizon: int = 32  # steps per env per iteration
@@ -58,11 +59,15 @@ class PPOConfig:
         require(self.clip > 0, f"config key 'ppo.clip' must be > 0, got {self.clip}")
         require(self.kl_target > 0, f"config key 'ppo.kl_target' must be > 0, got {self.kl_target}")
         require(0 < self.lr_min <= self.lr_max, "config keys 'ppo.lr_min' <= 'ppo.lr_max' must hold")
+        require(not (self.actor_per_arm and self.shared),
+                "config key 'ppo.actor_per_arm' needs 'ppo.shared: false' (separate actor and critic)")
         require(self.reward_scale > 0, f"config key 'ppo.reward_scale' must be > 0, got {self.reward_scale}")
 
-    def build_model(self, obs_dim: int, action_dim: int, obs_clip: float = 5.0) -> ActorCritic:
+    def build_model(self, obs_dim: int, action_dim: int, obs_clip: float = 5.0,
+                    groups: dict[str, list[int]] | None = None) -> ActorCritic:
+        per_arm = [list(g) for g in groups.values()] if self.actor_per_arm and groups else None
         return ActorCritic(obs_dim, action_dim, list(self.hidden), self.activation, self.shared,
-                           self.init_log_std, obs_clip)
+                           self.init_log_std, obs_clip, per_arm)
 
 
 def adapt_lr(lr: float, kl: float, cfg: PPOConfig) -> float:

@@ -36,7 +36,8 @@ def time_update(cfg, num_envs: int, threads: int, repeats: int, seed: int = 0) -
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
-    model = cfg.ppo.build_model(OBS_DIM, ACTION_DIM)
+    from mixline.tasks.coffee.task import CoffeeTask
+    model = cfg.ppo.build_model(OBS_DIM, ACTION_DIM, groups=CoffeeTask.action_groups)
     ppo = PPO(model, cfg.ppo)
     st = synthetic_storage(cfg, num_envs, g)
     adv, ret = ppo.returns(st, torch.zeros(num_envs))

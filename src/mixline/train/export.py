@@ -28,7 +28,7 @@ def load_model(ckpt: dict):
     """The ActorCritic of a training checkpoint (in eval mode)."""
     cfg = TrainConfig.from_dict(ckpt["config"])
     spec = ckpt["model_spec"]
-    model = PPOConfig.build_model(cfg.ppo, spec["obs_dim"], spec["action_dim"])
+    model = PPOConfig.build_model(cfg.ppo, spec["obs_dim"], spec["action_dim"], groups=spec.get("action_groups"))
     model.load_state_dict(ckpt["model"])
     return model.eval(), cfg
 

@@ -38,7 +38,7 @@ class OnPolicyRunner:
         torch.manual_seed(cfg.run.seed)  # model initialization
         self.env = env = env if env is not None else make_train_env(cfg)
         self.device = env.device
-        self.model = cfg.ppo.build_model(env.obs_dim, env.action_dim).to(self.device)
+        self.model = cfg.ppo.build_model(env.obs_dim, env.action_dim, groups=env.task.action_groups).to(self.device)
         self.ppo = PPO(self.model, cfg.ppo)
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed + 1)
         task = env.task
@@ -65,7 +65,8 @@ class OnPolicyRunner:
                 "wait": self.wait.state_dict(), "env": self.env.state_dict(), "obs": self.obs.clone(),
                 "reached": self.reached.clone(), "subgoal": None if self.subgoal is None else self.subgoal.clone(),
                 "recent_success": list(self.recent_success), "history": self.history,
-                "model_spec": {"obs_dim": self.env.obs_dim, "action_dim": self.env.action_dim}}
+                "model_spec": {"obs_dim": self.env.obs_dim, "action_dim": self.env.action_dim,
+                               "action_groups": dict(self.env.task.action_groups)}}
 
     def load_state_dict(self, d: dict) -> None:
         self.model.load_state_dict(d["model"])
