@@ -173,3 +173,17 @@ def test_auto_gripper_closes_only_around_the_object():
     assert any(x[1] for x in log), "auto gripper grasps and the lift succeeds"
     assert float(env.task.targets[0, 7]) == 0.0 and float(env.task.targets[0, 16]) == 0.0
     env.close()
+
+
+def test_auto_gripper_keeps_a_held_object_when_around_fails(monkeypatch):
+    from mixline.tasks.coffee import rewards as R
+    env = make(gripper="auto")
+    drive(env, ["spoon", "cup"], close=False)
+    assert bool(env.task.state().held.all())
+    monkeypatch.setattr(R, "around", lambda st: torch.zeros(st.q.shape[0], 2, dtype=torch.float64))
+    for _ in range(20):  # the pads no longer count as around (the object shifted in the hand)
+        env.step(torch.zeros(1, 18))
+    st = env.task.state()
+    assert torch.equal(env.task.targets[0, [7, 8, 16, 17]], torch.zeros(4, dtype=torch.float64))
+    assert bool(st.held.all()) and bool((st.obj_height > 0.1).all())  # still held and lifted
+    env.close()

@@ -117,7 +117,10 @@ class CoffeeTask(Task):
         self.targets = torch.clamp(self.targets + self.action_gain * actions.to(torch.float64),
                                    self.q_low, self.q_high)
         if self.cfg.gripper == "auto":
-            ready = rewards.around(self.state()) >= 1.5  # (N, 2) per arm
+            st = self.state()
+            # close when the pads are around the object; stay closed while both fingers hold it
+            # (a grasped object that shifts in the hand would otherwise fail `around` and be let go)
+            ready = (rewards.around(st) >= 1.5) | st.held  # (N, 2) per arm
             width = torch.where(ready, 0.0, FINGER_MAX).to(self.targets.dtype)
             self.targets[:, self.finger_cols] = width.repeat_interleave(2, dim=1)
         self.backend.ctrl[:] = self.targets
