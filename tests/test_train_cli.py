@@ -114,3 +114,43 @@ def test_report_curves_draws_a_png(smoke_run, tmp_path, capsys):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     assert main(["report", "curves", str(tmp_path / "missing"), "--out", str(out)]) == 2
     assert "no training history" in capsys.readouterr().err
+
+
+def test_sigterm_saves_a_resumable_checkpoint(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+    run_dir = tmp_path / "sig"
+    proc = subprocess.Popen([sys.executable, "-m", "mixline", "train", "--preset", "smoke", "--run-dir", str(run_dir),
+                             "--quiet", "--set", "run.num_envs=2", "--set", "run.max_iterations=100000",
+                             "--set", "run.checkpoint_every=100000", "--set", "ppo.horizon=4"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    hist = run_dir / "history.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and (not hist.exists() or len(hist.read_text().splitlines()) < 3):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["stop"] == "interrupted" and summary["iterations"] >= 3
+    from mixline.train import checkpoint
+    ck = checkpoint.load(run_dir)
+    assert ck["iteration"] == summary["iterations"]  # saved at the iteration it stopped after
+    assert len(hist.read_text().splitlines()) == ck["iteration"]
+
+
+def test_crafted_checkpoint_is_refused_without_running_code(tmp_path, capsys):
+    import pathlib
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (pathlib.Path.touch, (marker,))
+
+    bad = tmp_path / "evil.pt"
+    torch.save({"format": "mixline-train-v1", "model": Evil()}, bad)
+    assert main(["eval", str(bad)]) == 2
+    assert "refused" in capsys.readouterr().err
+    assert not marker.exists()

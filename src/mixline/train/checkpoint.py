@@ -1,4 +1,7 @@
-"""Training checkpoints: one torch file with everything a run needs to continue exactly."""
+"""Training checkpoints: one torch file with everything a run needs to continue exactly.
+
+Payloads hold only tensors, numbers, strings and containers of them (numpy arrays become tensors),
+so they load with `torch.load(weights_only=True)`: a crafted file cannot run code when loaded."""
 from __future__ import annotations
 
 import random
@@ -21,13 +24,29 @@ def rng_state() -> dict:
 
 def set_rng_state(d: dict) -> None:
     torch.set_rng_state(d["torch"])
-    np.random.set_state(d["numpy"])
-    random.setstate(d["python"])
+    kind, keys, pos, has_gauss, cached = d["numpy"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), int(pos), int(has_gauss), float(cached)))
+    version, internal, gauss = d["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+def _safe(obj):
+    """numpy arrays/scalars -> tensors/Python numbers, recursively (weights_only-loadable)."""
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(obj.copy())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {k: _safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        out = [_safe(v) for v in obj]
+        return tuple(out) if isinstance(obj, tuple) else out
+    return obj
 
 
 def save(path, payload: dict) -> Path:
     with atomic_path(path) as tmp:
-        torch.save({"format": FORMAT, **payload}, tmp)
+        torch.save(_safe({"format": FORMAT, **payload}), tmp)
     return Path(path)
 
 
@@ -36,7 +55,7 @@ def save_policy(path, payload: dict) -> Path:
     slim = {k: payload[k] for k in POLICY_KEYS}
     slim["wait"] = {**slim["wait"], "recent": []}
     with atomic_path(path) as tmp:
-        torch.save({"format": POLICY_FORMAT, **slim}, tmp)
+        torch.save(_safe({"format": POLICY_FORMAT, **slim}), tmp)
     return Path(path)
 
 
@@ -48,9 +67,11 @@ def load(path, policy_ok: bool = False) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # truncated or foreign files
-        raise ConfigError(f"checkpoint {path} cannot be read: {err}") from err
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConfigError(f"checkpoint {path} cannot be read (truncated, foreign, or holding code "
+                          f"objects, which are refused): {first}") from err
     formats = (FORMAT, POLICY_FORMAT) if policy_ok else (FORMAT,)
     if not isinstance(ckpt, dict) or ckpt.get("format") not in formats:
         what = "a mixline training or policy checkpoint" if policy_ok else "a mixline training checkpoint"

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import signal
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -211,12 +213,24 @@ class OnPolicyRunner:
 
     def train(self, progress=None) -> str:
         """Iterate until a stop condition; checkpoints every run.checkpoint_every iterations and at
-        the end. Returns the stop reason."""
+        the end. SIGINT/SIGTERM finish the current iteration, save and stop ("interrupted"); a
+        second SIGINT stops at once (the last periodic checkpoint stands). Returns the stop reason."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         (self.run_dir / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=1))
         # history.jsonl mirrors the checkpoint (a resumed run drops what came after it)
         with open(self.run_dir / "history.jsonl", "w") as f:
             f.writelines(json.dumps(r) + "\n" for r in self.history)
+        stop = {"signal": None}
+
+        def on_signal(signum, frame):
+            if stop["signal"] is not None and signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            stop["signal"] = signum
+            self.log(f"signal {signal.Signals(signum).name}: finishing iteration {self.iteration + 1}, then saving")
+
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         reason = self.done_reason()
         try:
             while reason is None:
@@ -228,11 +242,13 @@ class OnPolicyRunner:
                     progress(rec)
                 if self.iteration % self.cfg.run.checkpoint_every == 0:
                     self.save()
-                reason = self.done_reason()
+                reason = "interrupted" if stop["signal"] is not None else self.done_reason()
         except KeyboardInterrupt:
             # mid-iteration state cannot be resumed exactly: the last periodic checkpoint stands
             return "interrupted"
         finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
             if self.writer is not None:
                 self.writer.flush()
         self.save()
