@@ -35,34 +35,31 @@ class CoffeeState:
         self.actions = actions
         self.q_low, self.q_high = reader.q_low, reader.q_high
 
-    def _sites(self, ids):
-        return self._b.site_xpos[:, ids]
-
-    def _frames(self, ids):
-        n = self._b.qpos.shape[0]
-        return self._b.site_xmat[:, ids].view(n, *ids.shape, 3, 3)
+    # One gather per backend buffer (sites, frames, contact forces); the fields are views into it.
+    _site_pos = cached_property(lambda s: s._b.site_xpos[:, s._r.site_ids])  # (N, 10, 3)
+    _frame = cached_property(lambda s: s._b.site_xmat[:, s._r.frame_ids].view(-1, 4, 3, 3))
+    _force = cached_property(lambda s: torch.linalg.vector_norm(s._b.sensordata[:, s._r.force_idx], dim=-1))
 
     q = cached_property(lambda s: s._b.qpos[:, s._r.q_adr])
     qd = cached_property(lambda s: s._b.qvel[:, s._r.qd_adr])
-    grip_pos = cached_property(lambda s: s._sites(s._r.grip))
-    grip_rot = cached_property(lambda s: s._frames(s._r.grip))
-    pad_pos = cached_property(lambda s: s._sites(s._r.pads))
-    grasp_pos = cached_property(lambda s: s._sites(s._r.grasp))
+    grip_pos = cached_property(lambda s: s._site_pos[:, 0:2])
+    grip_rot = cached_property(lambda s: s._frame[:, 0:2])
+    pad_pos = cached_property(lambda s: s._site_pos[:, 2:6].unflatten(1, (2, 2)))
+    grasp_pos = cached_property(lambda s: s._site_pos[:, 6:8])
     _obj = cached_property(lambda s: s._b.qpos[:, s._r.obj_qpos])  # (N, 2, 7)
     obj_pos = cached_property(lambda s: s._obj[..., :3])
     obj_quat = cached_property(lambda s: s._obj[..., 3:])
-    obj_rot = cached_property(lambda s: s._frames(s._r.grasp))  # grasp sites carry their body's frame
+    obj_rot = cached_property(lambda s: s._frame[:, 2:4])  # grasp sites carry their body's frame
     obj_lin_vel = cached_property(lambda s: s._b.qvel[:, s._r.obj_dof])
     obj_height = cached_property(lambda s: s._b.qpos[:, s._r.obj_z] - s._r.rest_z)
-    spoon_tip = cached_property(lambda s: s._b.site_xpos[:, s._r.tip])
-    cup_rim = cached_property(lambda s: s._b.site_xpos[:, s._r.rim])
+    spoon_tip = cached_property(lambda s: s._site_pos[:, 8])
+    cup_rim = cached_property(lambda s: s._site_pos[:, 9])
     finger_contact = cached_property(lambda s: s._b.sensordata[:, s._r.finger_cols] > 0)
-    finger_force = cached_property(lambda s: s._r.force(s._r.finger_cols))
-    arm_table_force = cached_property(lambda s: s._r.force(s._r.arm_table_cols))
-    arm_other_object_force = cached_property(lambda s: s._r.force(s._r.arm_other_cols))
-    _pairs = cached_property(lambda s: s._r.force(s._r.pair_cols))
-    arm_arm_force = cached_property(lambda s: s._pairs[:, 0])
-    spoon_cup_force = cached_property(lambda s: s._pairs[:, 1])
+    finger_force = cached_property(lambda s: s._force[:, 0:4].unflatten(1, (2, 2)))
+    arm_table_force = cached_property(lambda s: s._force[:, 4:6])
+    arm_other_object_force = cached_property(lambda s: s._force[:, 6:8])
+    arm_arm_force = cached_property(lambda s: s._force[:, 8])
+    spoon_cup_force = cached_property(lambda s: s._force[:, 9])
 
     @cached_property
     def held(self) -> torch.Tensor:
@@ -100,25 +97,24 @@ class StateReader:
         t = lambda x: torch.tensor(x, device=dev)
         self.backend = backend
         self.q_adr, self.qd_adr, self.q_low, self.q_high, self.rest_z = q_adr, qd_adr, q_low, q_high, rest_z
-        self.grip = t([s[f"{a}grip"] for a in ARM_PREFIX])
-        self.pads = t([[s[f"{a}pad_{side}"] for side in ("left", "right")] for a in ARM_PREFIX])
-        self.grasp = t([s[f"{o}_grasp"] for o in OBJECTS])
-        self.tip, self.rim = s["spoon_tip"], s["cup_rim"]
+        grip = [s[f"{a}grip"] for a in ARM_PREFIX]
+        pads = [s[f"{a}pad_{side}"] for a in ARM_PREFIX for side in ("left", "right")]
+        grasp = [s[f"{o}_grasp"] for o in OBJECTS]
+        # site rows of CoffeeState._site_pos: grip (2), pads (2 x 2), grasp (2), spoon tip, cup rim
+        self.site_ids = t(grip + pads + grasp + [s["spoon_tip"], s["cup_rim"]])
+        self.frame_ids = t(grip + grasp)  # CoffeeState._frame: grip (2), grasp (2)
         self.obj_qpos = torch.stack([idx.spoon_qpos, idx.cup_qpos]).to(dev)  # (2, 7)
         self.obj_z = self.obj_qpos[:, 2]
         # linear-velocity dofs of the two free joints (2, 3)
         self.obj_dof = torch.stack([idx.spoon_dof0, idx.cup_dof0]).to(dev)[:, None] + torch.arange(3, device=dev)
         force = lambda name: idx.sensors[f"contact/{name}"].start
-        self.finger_cols = t([[force(f"{a}{side}_{o}") for side in ("left", "right")]
-                              for a, o in zip(ARM_PREFIX, OBJECTS)])  # (2, 2)
-        self.arm_table_cols = t([force(f"{a}table") for a in ARM_PREFIX])
-        self.arm_other_cols = t([force(f"{ARM_PREFIX[0]}cup"), force(f"{ARM_PREFIX[1]}spoon")])
-        self.pair_cols = t([force("arm_arm"), force("spoon_cup")])
-
-    def force(self, cols: torch.Tensor) -> torch.Tensor:
-        """Norm of the net force of contact sensors starting at `cols` (layout: found, fx, fy, fz)."""
-        idx = cols.unsqueeze(-1) + torch.arange(1, 4, device=cols.device)
-        return torch.linalg.vector_norm(self.backend.sensordata[:, idx], dim=-1)
+        fingers = [force(f"{a}{side}_{o}") for a, o in zip(ARM_PREFIX, OBJECTS) for side in ("left", "right")]
+        self.finger_cols = t(fingers).view(2, 2)
+        # force rows of CoffeeState._force: fingers (2 x 2), arm-table (2), arm-other object (2),
+        # arm-arm, spoon-cup; each sensor's layout is (found, fx, fy, fz)
+        starts = t(fingers + [force(f"{a}table") for a in ARM_PREFIX]
+                   + [force(f"{ARM_PREFIX[0]}cup"), force(f"{ARM_PREFIX[1]}spoon"), force("arm_arm"), force("spoon_cup")])
+        self.force_idx = starts.unsqueeze(-1) + torch.arange(1, 4, device=dev)
 
     def read(self, actions: torch.Tensor) -> CoffeeState:
         return CoffeeState(self, actions)

@@ -68,6 +68,10 @@ class CoffeeTask(Task):
             raise ConfigError(f"state bank '{cfg.state_bank}' holds {self.bank.targets.shape[1]} joint targets, "
                               f"this task has {ACTION_DIM}")
         self.reader = StateReader(i, backend, self.q_adr, self.qd_adr, self.q_low, self.q_high, self.rest_z)
+        # auto gripper: the close/open decision of each arm, taken from the state `evaluate` just read
+        # (the state the next action starts from), recomputed only for worlds replaced since
+        self._grip_ready = torch.zeros((n, 2), dtype=torch.bool, device=dev)
+        self._grip_stale = torch.ones(n, dtype=torch.bool, device=dev)
 
     def passive_actions(self) -> torch.Tensor | None:
         if self.cfg.gripper != "auto":
@@ -101,6 +105,7 @@ class CoffeeTask(Task):
     def after_reset(self, env_ids: torch.Tensor) -> None:
         """Clear per-episode bookkeeping of envs whose physics state was just replaced."""
         self.progress.reset(env_ids)
+        self._grip_stale[env_ids] = True
         self.unheld[env_ids] = 0
         self.time_seen[env_ids] = self.backend.time[env_ids]
 
@@ -117,13 +122,24 @@ class CoffeeTask(Task):
         self.targets = torch.clamp(self.targets + self.action_gain * actions.to(torch.float64),
                                    self.q_low, self.q_high)
         if self.cfg.gripper == "auto":
-            st = self.state()
-            # close when the pads are around the object; stay closed while both fingers hold it
-            # (a grasped object that shifts in the hand would otherwise fail `around` and be let go)
-            ready = (rewards.around(st) >= 1.5) | st.held  # (N, 2) per arm
-            width = torch.where(ready, 0.0, FINGER_MAX).to(self.targets.dtype)
+            if bool(self._grip_stale.any()):
+                fresh = self._gripper_ready(self.state())
+                self._grip_ready = torch.where(self._grip_stale[:, None], fresh, self._grip_ready)
+                self._grip_stale[:] = False
+            width = torch.where(self._grip_ready, 0.0, FINGER_MAX).to(self.targets.dtype)
             self.targets[:, self.finger_cols] = width.repeat_interleave(2, dim=1)
         self.backend.ctrl[:] = self.targets
+
+    @staticmethod
+    def _gripper_ready(st: CoffeeState) -> torch.Tensor:
+        """(N, 2) auto gripper: close when the pads are around the object; stay closed while both
+        fingers hold it (a grasped object that shifts in the hand would otherwise fail `around` and
+        be let go)."""
+        return (rewards.around(st) >= 1.5) | st.held
+
+    def load_state_dict(self, d: dict) -> None:
+        super().load_state_dict(d)
+        self._grip_stale[:] = True
 
     # -- observation ------------------------------------------------------------------------
     def observe(self) -> torch.Tensor:
@@ -204,6 +220,8 @@ class CoffeeTask(Task):
             succeeded = prog.stage_reached > stage
         terminated = failure | (succeeded & c.terminate_on_success)
         reward = torch.stack(list(terms.values())).sum(0).float()
+        if c.gripper == "auto":
+            self._grip_ready, self._grip_stale = self._gripper_ready(st), torch.zeros_like(self._grip_stale)
         extras.update({"failure": failure, "stage_reached": prog.stage_reached.clone(),
                        **{f"failure/{k}": v for k, v in fails.items()}})
         return StepResult(reward=reward, terminated=terminated, success=succeeded, terms=terms, extras=extras)
