@@ -177,7 +177,7 @@ def test_auto_gripper_closes_only_around_the_object():
 
 def test_auto_gripper_keeps_a_held_object_when_around_fails(monkeypatch):
     from mixline.tasks.coffee import rewards as R
-    env = make(gripper="auto")
+    env = make(gripper="auto", auto_hold=True)
     drive(env, ["spoon", "cup"], close=False)
     assert bool(env.task.state().held.all())
     monkeypatch.setattr(R, "around", lambda st: torch.zeros(st.q.shape[0], 2, dtype=torch.float64))

@@ -130,12 +130,12 @@ class CoffeeTask(Task):
             self.targets[:, self.finger_cols] = width.repeat_interleave(2, dim=1)
         self.backend.ctrl[:] = self.targets
 
-    @staticmethod
-    def _gripper_ready(st: CoffeeState) -> torch.Tensor:
-        """(N, 2) auto gripper: close when the pads are around the object; stay closed while both
-        fingers hold it (a grasped object that shifts in the hand would otherwise fail `around` and
-        be let go)."""
-        return (rewards.around(st) >= 1.5) | st.held
+    def _gripper_ready(self, st: CoffeeState) -> torch.Tensor:
+        """(N, 2) auto gripper: close when the pads are around the object; with `auto_hold`, also
+        stay closed while both fingers hold it (a grasped object that shifts in the hand would
+        otherwise fail `around` and be let go)."""
+        ready = rewards.around(st) >= 1.5
+        return ready | st.held if self.cfg.auto_hold else ready
 
     def load_state_dict(self, d: dict) -> None:
         super().load_state_dict(d)
