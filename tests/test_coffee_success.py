@@ -187,3 +187,15 @@ def test_auto_gripper_keeps_a_held_object_when_around_fails(monkeypatch):
     assert torch.equal(env.task.targets[0, [7, 8, 16, 17]], torch.zeros(4, dtype=torch.float64))
     assert bool(st.held.all()) and bool((st.obj_height > 0.1).all())  # still held and lifted
     env.close()
+
+
+def test_auto_hold_never_closes_an_open_gripper_on_contact_alone(monkeypatch):
+    from mixline.tasks.coffee import rewards as R
+    from mixline.tasks.coffee.state import CoffeeState
+    env = make(gripper="auto", auto_hold=True)
+    monkeypatch.setattr(R, "around", lambda st: torch.zeros(st.q.shape[0], 2, dtype=torch.float64))
+    monkeypatch.setattr(CoffeeState, "held", property(lambda self: torch.ones(self.q.shape[0], 2, dtype=torch.bool)))
+    for _ in range(5):  # both fingers "touch" but were never closed by the around rule
+        env.step(torch.zeros(1, 18))
+    assert torch.allclose(env.task.targets[0, [7, 8, 16, 17]], torch.full((4,), 0.04, dtype=torch.float64))
+    env.close()

@@ -26,7 +26,7 @@ class CoffeeConfig:
     # "learned": the policy's finger actions drive the fingers; "auto": as in the reference, the
     # fingers close when the around test holds (pads on both sides of the object), else open.
     gripper: Literal["learned", "auto"] = "learned"
-    auto_hold: bool = False  # auto mode: fingers also stay closed while both touch the object
+    auto_hold: bool = False  # auto mode: a closed gripper stays closed while both fingers touch the object
     state_bank: str = ""  # .npz of saved full physics states to reset from (instead of the home pose)
     # Stage-1 success: both objects held by both fingers of their gripper and lifted this high
     # above their rest height, for this many consecutive control steps.

@@ -131,11 +131,15 @@ class CoffeeTask(Task):
         self.backend.ctrl[:] = self.targets
 
     def _gripper_ready(self, st: CoffeeState) -> torch.Tensor:
-        """(N, 2) auto gripper: close when the pads are around the object; with `auto_hold`, also
-        stay closed while both fingers hold it (a grasped object that shifts in the hand would
-        otherwise fail `around` and be let go)."""
+        """(N, 2) auto gripper: close when the pads are around the object; with `auto_hold`, a
+        gripper that is closed stays closed while both fingers hold the object (a grasped object
+        that shifts in the hand would otherwise fail `around` and be let go). Contact alone never
+        closes an open gripper."""
         ready = rewards.around(st) >= 1.5
-        return ready | st.held if self.cfg.auto_hold else ready
+        if not self.cfg.auto_hold:
+            return ready
+        closed = self.targets[:, self.finger_cols].view(-1, 2, 2).amax(-1) == 0.0
+        return ready | (closed & st.held)
 
     def load_state_dict(self, d: dict) -> None:
         super().load_state_dict(d)
