@@ -199,3 +199,19 @@ def test_auto_hold_never_closes_an_open_gripper_on_contact_alone(monkeypatch):
         env.step(torch.zeros(1, 18))
     assert torch.allclose(env.task.targets[0, [7, 8, 16, 17]], torch.full((4,), 0.04, dtype=torch.float64))
     env.close()
+
+
+def test_truncate_on_success_ends_the_episode_without_terminating(monkeypatch):
+    from mixline.tasks.coffee import success as S
+    monkeypatch.setattr(S, "arm_lifted_and_held", lambda st, h: torch.ones(st.q.shape[0], 2, dtype=torch.bool))
+    env = mixline.make_env("coffee/grasp_lift", num_envs=1, seed=0, success_hold_steps=3, truncate_on_success=True)
+    env.reset()
+    flags = []
+    for _ in range(3):
+        _, _, term, trunc, info = env.step(torch.zeros(1, 18))
+        flags.append((bool(term[0]), bool(trunc[0]), bool(info["success"][0])))
+    assert flags == [(False, False, False), (False, False, False), (False, True, True)]
+    assert "final_obs" in info and int(info["episode"]["length"][0]) == 3 and bool(info["episode"]["success"][0])
+    env.close()
+    with pytest.raises(mixline.config.ConfigError, match="exclude each other"):
+        mixline.make_env("coffee/grasp_lift", 1, terminate_on_success=True, truncate_on_success=True)

@@ -3,7 +3,7 @@
 defaults:
   run: {num_envs: 64, max_iterations: 20000, max_minutes: 88, checkpoint_every: 25, stop_success: 0.95}
   ppo: {horizon: 32, epochs: 5, minibatches: 4, shared: false, actor_per_arm: true, init_log_std: -1.0, lr_schedule: fixed, lr: 3.0e-4}
-  env: {gripper: auto}
+  env: {gripper: auto, truncate_on_success: true}
 tasks:
   coffee/grasp_lift:
     wait:

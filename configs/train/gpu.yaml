@@ -2,7 +2,7 @@
 defaults:
   run: {num_envs: 4096, max_iterations: 5000, checkpoint_every: 50, stop_success: 0.95}
   ppo: {horizon: 16, epochs: 8, minibatches: 8}
-  env: {gripper: auto}
+  env: {gripper: auto, truncate_on_success: true}
 tasks:
   coffee/grasp_lift:
     wait:

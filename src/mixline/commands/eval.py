@@ -76,7 +76,8 @@ def run(args) -> int:
     sets = parse_sets(args.sets)
     if set(sets) - {"env"}:
         raise ConfigError("eval --set takes env.KEY=VALUE only")
-    env_kw = {**cfg.env, **sets.get("env", {}), "terminate_on_success": True, "num_threads": args.threads}
+    env_kw = {**cfg.env, **sets.get("env", {}), "terminate_on_success": True, "truncate_on_success": False,
+              "num_threads": args.threads}
     if args.state_bank:
         env_kw["state_bank"] = args.state_bank
     if task.split("/")[-1] not in ("insert", "stir"):

@@ -60,7 +60,10 @@ class BatchedEnv:
         self.episode_step += 1
         self.episode_return += res.reward
         terminated = res.terminated
-        truncated = (self.episode_step >= self.episode_length) & ~terminated
+        truncated = self.episode_step >= self.episode_length
+        if res.truncated is not None:
+            truncated = truncated | res.truncated
+        truncated = truncated & ~terminated
         done = terminated | truncated
         info = {"reward_terms": res.terms, "success": res.success, "done": done, **res.extras}
         if bool(done.any()):

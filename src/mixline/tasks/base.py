@@ -16,6 +16,7 @@ class StepResult:
     terminated: torch.Tensor  # (N,) bool: failure or success end, not a time-out
     success: torch.Tensor  # (N,) bool
     terms: dict[str, torch.Tensor] = field(default_factory=dict)  # weighted per-term rewards (N,)
+    truncated: torch.Tensor | None = None  # (N,) bool: the task ends these episodes without failure
     extras: dict[str, torch.Tensor] = field(default_factory=dict)
 
 

@@ -33,6 +33,10 @@ class CoffeeConfig:
     lift_height: float = 0.10
     success_hold_steps: int = 10
     terminate_on_success: bool = False
+    # End at success as a truncation instead: learners bootstrap from the success state as if the
+    # episode went on (PPO training), so success is not cut short of its future reward, and the
+    # policy need not learn to hold the object still for the rest of a long episode.
+    truncate_on_success: bool = False
     # Stage 2: tip at least this far below the rim, inside the cup, cup tilted less than upright_deg.
     insert_depth: float = 0.01
     upright_deg: float = 20.0
@@ -78,6 +82,8 @@ class CoffeeConfig:
     w_cup_tilt: float = -2.0
 
     def validate(self) -> None:
+        require(not (self.terminate_on_success and self.truncate_on_success),
+                "config keys 'terminate_on_success' and 'truncate_on_success' exclude each other")
         require(self.episode_length > 0, f"config key 'episode_length' must be > 0, got {self.episode_length}")
         require(self.control_dt > 0, f"config key 'control_dt' must be > 0, got {self.control_dt}")
         require(self.substeps > 0, f"config key 'substeps' must be > 0, got {self.substeps}")

@@ -223,9 +223,11 @@ class CoffeeTask(Task):
             prog.stage_reached = torch.where(done, stage + 1, prog.stage_reached)
             succeeded = prog.stage_reached > stage
         terminated = failure | (succeeded & c.terminate_on_success)
+        truncated = succeeded & c.truncate_on_success if c.truncate_on_success else None
         reward = torch.stack(list(terms.values())).sum(0).float()
         if c.gripper == "auto":
             self._grip_ready, self._grip_stale = self._gripper_ready(st), torch.zeros_like(self._grip_stale)
         extras.update({"failure": failure, "stage_reached": prog.stage_reached.clone(),
                        **{f"failure/{k}": v for k, v in fails.items()}})
-        return StepResult(reward=reward, terminated=terminated, success=succeeded, terms=terms, extras=extras)
+        return StepResult(reward=reward, terminated=terminated, success=succeeded, terms=terms, extras=extras,
+                          truncated=truncated)
