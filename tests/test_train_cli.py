@@ -154,3 +154,14 @@ def test_crafted_checkpoint_is_refused_without_running_code(tmp_path, capsys):
     assert main(["eval", str(bad)]) == 2
     assert "refused" in capsys.readouterr().err
     assert not marker.exists()
+
+
+def test_eval_wait_rule_as_trained_or_forced(smoke_run, capsys):
+    args = ["eval", str(smoke_run), "--episodes", "2", "--num-envs", "2", "--json", "--quiet",
+            "--set", "env.episode_length=10"]
+    assert main(args) == 0
+    trained = json.loads(capsys.readouterr().out)
+    assert (trained["wait_rule"], trained["wait_phase"]) == (True, "both")  # the checkpoint's phase and rule
+    assert main(args + ["--wait-rule", "off"]) == 0
+    forced = json.loads(capsys.readouterr().out)
+    assert (forced["wait_rule"], forced["wait_phase"]) == (False, "all")  # every arm acts, no hold rule

@@ -88,9 +88,14 @@ class ActorCritic(nn.Module):
         x = self.obs_norm(obs)
         return self.mu(self.trunk(x)) if self.shared else self._actor(x)
 
+    def mean_and_value(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(action mean, value in reward units) of raw observations."""
+        mu, value_n = self.heads(obs)
+        return mu, self.value_norm.denormalize(value_n.unsqueeze(-1)).squeeze(-1)
+
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """Value in reward units (denormalized)."""
-        return self.value_norm.denormalize(self.heads(obs)[1].unsqueeze(-1)).squeeze(-1)
+        return self.mean_and_value(obs)[1]
 
     @property
     def std(self) -> torch.Tensor:

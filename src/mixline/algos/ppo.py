@@ -98,7 +98,7 @@ class PPO:
         cfg, model = self.cfg, self.model
         vn = model.value_norm
         vn.update(returns.reshape(-1, 1))  # value targets in the (updated) normalized space
-        norm = lambda v: ((v - vn.mean.float()) / torch.sqrt(vn.var + vn.eps).float())
+        norm = lambda v: vn(v.unsqueeze(-1)).squeeze(-1)  # clip is inf for values
         data = storage.flat(advantages=advantages, returns=returns)
         if cfg.normalize_advantage:
             a = data["advantages"]

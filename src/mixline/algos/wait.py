@@ -24,6 +24,14 @@ import torch
 from mixline.config import ConfigError, require
 
 
+def current_subgoal(info: dict | None) -> torch.Tensor | None:
+    """The per-arm sub-goal flags the next action responds to: the step's `info["subgoal"]`, cleared
+    for envs that were just reset (their flags belong to the finished episode)."""
+    if info is None or info.get("subgoal") is None:
+        return None
+    return info["subgoal"] & ~info["done"].unsqueeze(-1)
+
+
 @dataclass(frozen=True)
 class WaitPhase:
     name: str
@@ -108,9 +116,7 @@ class WaitSchedule:
         success. The phase's measure: all its learning arms reached their sub-goal (or, for a task
         without sub-goals, task success)."""
         learn = self.learning
-        ok = reached[:, learn].all(1) if reached is not None else success
-        if bool(learn.all()):
-            ok = success
+        ok = success if reached is None or bool(learn.all()) else reached[:, learn].all(1)
         self.recent.extend(bool(x) for x in ok.tolist())
 
     @property

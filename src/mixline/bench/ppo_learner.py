@@ -25,10 +25,11 @@ def synthetic_storage(cfg, num_envs: int, generator: torch.Generator) -> Rollout
     st = RolloutStorage(cfg.ppo.horizon, num_envs, OBS_DIM, ACTION_DIM, "cpu")
     T, N = cfg.ppo.horizon, num_envs
     r = lambda *s: torch.randn((T, N, *s), generator=generator)
+    obs, actions, mu, values, rewards, log_prob = r(OBS_DIM), r(ACTION_DIM), 0.1 * r(ACTION_DIM), r(), r(), r() - 20
+    dones = torch.rand((T, N), generator=generator) < 0.01
     for t in range(T):
-        st.add(obs=r(OBS_DIM)[t], actions=r(ACTION_DIM)[t], loss_mask=torch.ones(N, ACTION_DIM),
-               log_prob=r()[t] - 20, mu=0.1 * r(ACTION_DIM)[t], values=r()[t], rewards=r()[t],
-               dones=torch.rand(N, generator=generator) < 0.01)
+        st.add(obs=obs[t], actions=actions[t], loss_mask=torch.ones(N, ACTION_DIM), log_prob=log_prob[t],
+               mu=mu[t], values=values[t], rewards=rewards[t], dones=dones[t])
     return st
 
 

@@ -47,15 +47,13 @@ class PolicyActor:
 
     def act(self):
         import torch
+
+        from mixline.algos.wait import current_subgoal
         with torch.no_grad():
             a = self.policy(self.env.last_obs)
         if self.wait is None:
             return a
-        info = self.env.last_info
-        sub = None
-        if info is not None and info.get("subgoal") is not None:
-            sub = info["subgoal"] & ~info["done"].unsqueeze(-1)
-        act_mask, _ = self.wait.masks(sub, self.env.num_envs)
+        act_mask, _ = self.wait.masks(current_subgoal(self.env.last_info), self.env.num_envs)
         return a * act_mask
 
 
@@ -89,11 +87,12 @@ def run(args) -> int:
         env.close()
         raise ConfigError(f"checkpoint policy maps {policy.model.obs_dim} -> {policy.model.action_dim}, "
                           f"{task} has obs {env.obs_dim}, actions {env.action_dim}")
-    wait_cfg = cfg.wait
-    if args.wait_rule != "auto":
-        wait_cfg = WaitConfig(mode="on", phases=cfg.wait.phases, hold=args.wait_rule == "on", window=cfg.wait.window)
-    wait = WaitSchedule(wait_cfg, env.task.action_groups, env.action_dim, env.task.passive_actions(), env.device)
-    wait.load_state_dict({**ckpt["wait"], "recent": []}) if wait_cfg.mode == "on" and cfg.wait.mode == "on" else None
+    if args.wait_rule == "auto":  # the phase and rule the checkpoint was at
+        wait = WaitSchedule(cfg.wait, env.task.action_groups, env.action_dim, env.task.passive_actions(), env.device)
+        wait.load_state_dict({**ckpt["wait"], "recent": []})
+    else:  # every arm acts; only the in-episode rule is forced on or off
+        wait = WaitSchedule(WaitConfig(hold=args.wait_rule == "on"), env.task.action_groups, env.action_dim,
+                            env.task.passive_actions(), env.device)
     try:
         writer, on_step = video_recorder(args.video, env) if args.video else (None, None)
         try:

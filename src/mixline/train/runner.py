@@ -20,7 +20,7 @@ import torch
 from mixline.algos.networks import gaussian_log_prob
 from mixline.algos.ppo import PPO
 from mixline.algos.storage import RolloutStorage
-from mixline.algos.wait import WaitSchedule
+from mixline.algos.wait import WaitSchedule, current_subgoal
 from mixline.train import checkpoint
 from mixline.train.config import TrainConfig
 
@@ -104,8 +104,7 @@ class OnPolicyRunner:
         std = log_std.exp()
         for _ in range(cfg.horizon):
             act_mask, loss_mask = self.wait.masks(self.subgoal, n)
-            mu, value_n = model.heads(obs)
-            value = model.value_norm.denormalize(value_n.unsqueeze(-1)).squeeze(-1)
+            mu, value = model.mean_and_value(obs)
             actions = mu + std * torch.randn(mu.shape, generator=self.generator, device=self.device)
             log_prob = gaussian_log_prob(actions, mu, log_std, loss_mask)
             t0 = time.perf_counter()
@@ -132,7 +131,7 @@ class OnPolicyRunner:
                 fails = [v[ids] for k, v in info.items() if k.startswith("failure/")]
                 episodes["failure"].append(torch.stack(fails, 1) if fails else torch.zeros((len(ids), 0)))
                 self.reached[ids] = False
-            self.subgoal = None if sub is None else sub & ~done.unsqueeze(-1)
+            self.subgoal = current_subgoal(info)
             obs = next_obs
         self.obs = obs
         last_values = model.value(obs)

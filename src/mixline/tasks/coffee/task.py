@@ -226,7 +226,8 @@ class CoffeeTask(Task):
         truncated = succeeded & c.truncate_on_success if c.truncate_on_success else None
         reward = torch.stack(list(terms.values())).sum(0).float()
         if c.gripper == "auto":
-            self._grip_ready, self._grip_stale = self._gripper_ready(st), torch.zeros_like(self._grip_stale)
+            self._grip_ready = self._gripper_ready(st)
+            self._grip_stale.zero_()
         extras.update({"failure": failure, "stage_reached": prog.stage_reached.clone(),
                        **{f"failure/{k}": v for k, v in fails.items()}})
         return StepResult(reward=reward, terminated=terminated, success=succeeded, terms=terms, extras=extras,
