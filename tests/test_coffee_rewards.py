@@ -37,7 +37,8 @@ def cfg(env):
 
 
 def f(x):
-    return float(x[0])
+    """Env 0's value, summed over the arms for per-arm terms."""
+    return float(x[0].sum())
 
 
 def increasing(vals):
@@ -289,7 +290,7 @@ def test_full_task_stage_offsets_order_the_stages(st, cfg):
     for s in (st, at_grasp(st), with_tip(at_grasp(st), (0.0, 0.0, 0.05))):
         totals = []
         for k in range(4):
-            terms = R.stage_rewards(s, cfg, torch.tensor([k]), {"stir_delta": torch.tensor([0.01])}, offset=True)
+            terms = R.stage_rewards(s, cfg, torch.tensor([k]), {"stir_delta": torch.tensor([0.01])}, offset=True).terms
             assert float(terms["stage_offset"][0]) == pytest.approx(off[k])
             totals.append(f(torch.stack(list(terms.values())).sum(0)))
         assert increasing(totals), totals
@@ -307,9 +308,22 @@ def test_term_values_stay_in_their_declared_ranges(st, cfg):
             assert t.lo - 1e-9 <= v <= t.hi + 1e-9, name
 
 
+def test_arm_split_credits_each_arm_with_its_own_terms(st, cfg):
+    stage = torch.tensor([0])
+    base = R.stage_rewards(st, cfg, stage, split_arms=True)
+    assert base.per_arm.shape == (1, 2)
+    assert float(base.per_arm.sum()) == pytest.approx(float(torch.stack(list(base.terms.values())).sum()))
+    g = st.grip_pos.clone()
+    g[:, 1] += torch.tensor([0.0, 0.0, 0.3], dtype=g.dtype)  # only the cup arm's hand moves away
+    moved = R.stage_rewards(st.replace(grip_pos=g), cfg, stage, split_arms=True).per_arm
+    assert float(moved[0, 0]) == pytest.approx(float(base.per_arm[0, 0]))  # the spoon arm's share is untouched
+    assert float(moved[0, 1]) < float(base.per_arm[0, 1]) - 0.1
+    assert R.stage_rewards(st, cfg, stage).per_arm is None  # computed only on request
+
+
 @pytest.mark.parametrize("name", ["coffee/grasp_lift", "coffee/insert", "coffee/stir", "coffee/full"])
 def test_env_reward_is_the_sum_of_the_reported_terms(name):
-    env = mixline.make_env(name, 2, seed=0)
+    env = mixline.make_env(name, 2, seed=0, group_rewards=True)
     env.reset()
     stage = {"coffee/grasp_lift": 0, "coffee/insert": 1, "coffee/stir": 2, "coffee/full": 0}[name]
     for _ in range(3):
@@ -320,6 +334,7 @@ def test_env_reward_is_the_sum_of_the_reported_terms(name):
         expect = {n for names in R.STAGE_TERMS for n in names} | set(R.COMMON_TERMS) | {"stage_offset"}
     assert set(terms) == expect
     assert torch.allclose(reward, torch.stack(list(terms.values())).sum(0).float())
+    assert torch.allclose(info["group_reward"].sum(1), reward, atol=1e-5)  # the arms' shares add up
     assert reward.dtype == torch.float32 and float(terms["action"].max()) < 0
     env.close()
 

@@ -7,9 +7,10 @@ import math
 import pytest
 import torch
 
+from mixline.algos.networks import gaussian_log_prob
 from mixline.algos.normalizer import RunningNorm
-from mixline.algos.ppo import PPOConfig, adapt_lr
-from mixline.algos.storage import gae
+from mixline.algos.ppo import PPO, PPOConfig, adapt_lr
+from mixline.algos.storage import RolloutStorage, gae
 from mixline.algos.wait import WaitConfig, WaitPhase, WaitSchedule
 from mixline.config import ConfigError
 from mixline.train.config import build, make_config, parse_sets
@@ -25,7 +26,9 @@ def _in_tmp(tmp_path, monkeypatch):
 
 class ToyReach:
     """2-D point reaching a target: obs (pos, target), action = velocity, reward -|pos - target|,
-    20-step episodes (time-outs), leaving the ±2 box is a failure. Batched, no physics."""
+    20-step episodes (time-outs), leaving the ±2 box is a failure. Batched, no physics. Each axis
+    is an action group; info["group_reward"] splits the reward by axis (-|dx|, -|dy|, scaled to
+    sum to the reward)."""
 
     obs_dim, action_dim = 4, 2
 
@@ -62,7 +65,9 @@ class ToyReach:
         terminated = (self.s[:, :2].abs() > 2).any(1)
         truncated = (self.t >= self.episode_length) & ~terminated
         done = terminated | truncated
-        info = {"reward_terms": {"distance": reward}, "done": done}
+        err = (self.s[:, :2] - self.s[:, 2:]).abs()
+        split = -err * (d / err.sum(1).clamp_min(1e-9))[:, None]
+        info = {"reward_terms": {"distance": reward}, "done": done, "group_reward": split}
         obs = self.s.clone()
         if bool(done.any()):
             ids = torch.nonzero(done).squeeze(1)
@@ -115,15 +120,15 @@ def test_truncated_steps_bootstrap_from_the_final_observation(tmp_path):
     for t, info in enumerate(env.infos):
         raw = info["reward_terms"]["distance"] * scale
         if "final_obs" not in info:
-            assert torch.allclose(st.rewards[t], raw)
+            assert torch.allclose(st.rewards[t, :, 0], raw)
             continue
         with torch.no_grad():
-            boot = gamma * runner.model.value(info["final_obs"])
+            boot = gamma * runner.model.value(info["final_obs"])[:, 0]
         truncated = info["episode"]["length"] == env.episode_length
         ids = info["episode"]["env_ids"]
         expect = raw.clone()
         expect[ids[truncated]] += boot[ids[truncated]]
-        assert torch.allclose(st.rewards[t], expect, atol=1e-6)
+        assert torch.allclose(st.rewards[t, :, 0], expect, atol=1e-6)
         checked += int(truncated.sum())
     assert checked >= 4  # 5-step episodes: every env timed out at least once in 16 steps
 
@@ -259,3 +264,63 @@ def test_per_arm_actors_leave_a_locked_arm_untouched(tmp_path):
     obs = torch.randn(3, 4)
     mu = runner.model(obs)
     assert mu.shape == (3, 2) and torch.allclose(mu[:, 1:], runner.model.actors[1](runner.model.obs_norm(obs)))
+
+
+# -- per-arm credit ---------------------------------------------------------------------------------
+def _per_arm_update(rewards_y: torch.Tensor):
+    """One PPO update of a fresh per-arm model on a fixed random batch whose y-arm rewards are
+    `rewards_y`; returns the model."""
+    torch.manual_seed(0)
+    cfg = PPOConfig(hidden=(16,), shared=False, actor_per_arm=True, credit="per_arm", epochs=2, minibatches=2,
+                    max_grad_norm=1e9)  # no global clipping: it would couple the arms' step sizes
+    model = cfg.build_model(4, 2, groups=ToyReach.task.action_groups)
+    g = torch.Generator().manual_seed(1)
+    T, N = 8, 16
+    st = RolloutStorage(T, N, 4, 2, "cpu", model.value_dim)
+    for t in range(T):
+        obs, actions = torch.randn(N, 4, generator=g), torch.randn(N, 2, generator=g)
+        mu, values = model.mean_and_value(obs)
+        lp = gaussian_log_prob(actions, mu, model.log_std.expand(N, -1), torch.ones(N, 2), model.credit)
+        rewards = torch.stack([torch.randn(N, generator=g), rewards_y[t]], 1)
+        st.add(obs=obs, actions=actions, loss_mask=torch.ones(N, 2), log_prob=lp.detach(), mu=mu.detach(),
+               values=values.detach(), rewards=rewards, dones=torch.zeros(N, dtype=torch.bool))
+    ppo = PPO(model, cfg)
+    adv, ret = ppo.returns(st, torch.zeros(N, 2))
+    ppo.update(st, adv, ret, torch.Generator().manual_seed(2))
+    return model
+
+
+def test_per_arm_credit_trains_each_arm_on_its_own_reward_only():
+    a = _per_arm_update(torch.randn(8, 16, generator=torch.Generator().manual_seed(3)))
+    b = _per_arm_update(torch.randn(8, 16, generator=torch.Generator().manual_seed(4)))
+    # the x actor (and x's log-std) learned the same from both batches: the y rewards never reach it
+    assert all(torch.equal(p, q) for p, q in zip(a.actors[0].parameters(), b.actors[0].parameters()))
+    assert torch.equal(a.log_std[0], b.log_std[0])
+    assert not all(torch.equal(p, q) for p, q in zip(a.actors[1].parameters(), b.actors[1].parameters()))
+    assert not torch.equal(a.log_std[1], b.log_std[1])
+    assert a.value_dim == 2 and a.value_norm.mean.shape == (2,)
+
+
+def test_per_arm_credit_learns_and_needs_group_rewards(tmp_path):
+    cfg = build("toy/reach", {"run": {"num_envs": 32, "max_iterations": 40, "seed": 0},
+                              "ppo": {"hidden": [32, 32], "horizon": 16, "epochs": 4, "minibatches": 2, "lr": 3e-3,
+                                      "reward_scale": 0.1, "shared": False, "actor_per_arm": True,
+                                      "credit": "per_arm"}})
+    runner = OnPolicyRunner(cfg, tmp_path / "credit", env=ToyReach(32), writer=False)
+    runner.train()
+    returns = [r["rollout/return"] for r in runner.history if "rollout/return" in r]
+    first, last = sum(returns[:3]) / 3, sum(returns[-3:]) / 3
+    assert last > first + 0.4 * abs(first), (first, last)
+    assert runner.storage.rewards.shape == (16, 32, 2)
+
+    class NoSplit(ToyReach):
+        def step(self, a):
+            out = super().step(a)
+            del out[-1]["group_reward"]
+            return out
+
+    runner = OnPolicyRunner(cfg, tmp_path / "nosplit", env=NoSplit(4), writer=False)
+    with pytest.raises(ValueError, match="group_reward"):
+        runner.rollout()
+    with pytest.raises(ConfigError, match="ppo.credit"):
+        PPOConfig(credit="per_arm").build_model(4, 2, groups=None)

@@ -4,6 +4,11 @@ adaptive-KL learning rate, bounds loss on action means, gradient clipping).
 The update reads a `RolloutStorage` whose `loss_mask` marks, per step and action dim, which actions
 the policy is trained on: arms locked or waiting (wait training) and dims the env overrides (the
 auto gripper) are left out of log-probabilities, entropy, KL and the bounds loss.
+
+Credit (`credit: per_arm`): the env reports each arm's share of the reward (info["group_reward"]),
+the critic has one value per arm, GAE runs per arm, and each arm's log-probability ratio is clipped
+and weighted by its own advantage: the surrogate is the sum of one PPO objective per arm. With one
+team reward an arm's advantage carries the other arm's luck (measured in docs/RESULTS.md).
 """
 from __future__ import annotations
 
@@ -15,7 +20,7 @@ from torch import nn
 
 from mixline.algos.networks import ActorCritic, gaussian_entropy, gaussian_kl, gaussian_log_prob
 from mixline.algos.storage import RolloutStorage, gae
-from mixline.config import require
+from mixline.config import ConfigError, require
 
 
 @dataclass(frozen=True)
@@ -25,6 +30,7 @@ class PPOConfig:
     activation: Literal["elu", "relu", "tanh", "silu"] = "elu"
     shared: bool = True
     actor_per_arm: bool = False  # one actor MLP per action group (needs shared: false); see ActorCritic
+    credit: Literal["team", "per_arm"] = "team"  # one advantage for all actions, or one per action group
     init_log_std: float = 0.0
     # rollout and loss
     horizon: int = 32  # steps per env per iteration
@@ -62,12 +68,16 @@ class PPOConfig:
         require(not (self.actor_per_arm and self.shared),
                 "config key 'ppo.actor_per_arm' needs 'ppo.shared: false' (separate actor and critic)")
         require(self.reward_scale > 0, f"config key 'ppo.reward_scale' must be > 0, got {self.reward_scale}")
+        require(self.credit in ("team", "per_arm"), f"config key 'ppo.credit' must be team or per_arm, got {self.credit!r}")
 
     def build_model(self, obs_dim: int, action_dim: int, obs_clip: float = 5.0,
                     groups: dict[str, list[int]] | None = None) -> ActorCritic:
-        per_arm = [list(g) for g in groups.values()] if self.actor_per_arm and groups else None
+        arms = [list(g) for g in groups.values()] if groups else None
+        if self.credit == "per_arm" and not arms:
+            raise ConfigError("config key 'ppo.credit: per_arm' needs a task with action groups (arms)")
         return ActorCritic(obs_dim, action_dim, list(self.hidden), self.activation, self.shared,
-                           self.init_log_std, obs_clip, per_arm)
+                           self.init_log_std, obs_clip, arms if self.actor_per_arm else None,
+                           arms if self.credit == "per_arm" else None)
 
 
 def adapt_lr(lr: float, kl: float, cfg: PPOConfig) -> float:
@@ -97,13 +107,12 @@ class PPO:
         """Epochs × minibatches of gradient steps; returns mean losses and statistics."""
         cfg, model = self.cfg, self.model
         vn = model.value_norm
-        vn.update(returns.reshape(-1, 1))  # value targets in the (updated) normalized space
-        norm = lambda v: vn(v.unsqueeze(-1)).squeeze(-1)  # clip is inf for values
+        vn.update(returns.reshape(-1, model.value_dim))  # value targets in the (updated) normalized space
         data = storage.flat(advantages=advantages, returns=returns)
-        if cfg.normalize_advantage:
+        if cfg.normalize_advantage:  # per credit group
             a = data["advantages"]
-            data["advantages"] = (a - a.mean()) / (a.std() + 1e-8)
-        data["target_n"], data["old_value_n"] = norm(data["returns"]), norm(data["values"])
+            data["advantages"] = (a - a.mean(0)) / (a.std(0) + 1e-8)
+        data["target_n"], data["old_value_n"] = vn(data["returns"]), vn(data["values"])  # clip is inf
         self._old_log_std = model.log_std.detach().clone()  # the std the rollout sampled with
         total = data["obs"].shape[0]
         size = max(1, total // cfg.minibatches)
@@ -127,7 +136,7 @@ class PPO:
         active = mask.sum(-1).clamp_min(1.0)
         mu, value_n = model.heads(mb["obs"])
         log_std = model.log_std.expand_as(mu)
-        log_prob = gaussian_log_prob(mb["actions"], mu, log_std, mask)
+        log_prob = gaussian_log_prob(mb["actions"], mu, log_std, mask, model.credit)  # (B, K)
         with torch.no_grad():
             kl = gaussian_kl(mb["mu"], self._old_log_std.expand_as(mu), mu, log_std, mask).mean()
         if cfg.lr_schedule == "adaptive":

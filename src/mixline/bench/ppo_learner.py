@@ -21,11 +21,11 @@ from mixline.train.config import make_config
 OBS_DIM, ACTION_DIM = 74, 18  # coffee tasks
 
 
-def synthetic_storage(cfg, num_envs: int, generator: torch.Generator) -> RolloutStorage:
-    st = RolloutStorage(cfg.ppo.horizon, num_envs, OBS_DIM, ACTION_DIM, "cpu")
-    T, N = cfg.ppo.horizon, num_envs
+def synthetic_storage(cfg, num_envs: int, generator: torch.Generator, value_dim: int) -> RolloutStorage:
+    st = RolloutStorage(cfg.ppo.horizon, num_envs, OBS_DIM, ACTION_DIM, "cpu", value_dim)
+    T, N, K = cfg.ppo.horizon, num_envs, value_dim
     r = lambda *s: torch.randn((T, N, *s), generator=generator)
-    obs, actions, mu, values, rewards, log_prob = r(OBS_DIM), r(ACTION_DIM), 0.1 * r(ACTION_DIM), r(), r(), r() - 20
+    obs, actions, mu, values, rewards, log_prob = r(OBS_DIM), r(ACTION_DIM), 0.1 * r(ACTION_DIM), r(K), r(K), r(K) - 20
     dones = torch.rand((T, N), generator=generator) < 0.01
     for t in range(T):
         st.add(obs=obs[t], actions=actions[t], loss_mask=torch.ones(N, ACTION_DIM), log_prob=log_prob[t],
@@ -40,8 +40,8 @@ def time_update(cfg, num_envs: int, threads: int, repeats: int, seed: int = 0) -
     from mixline.tasks.coffee.task import CoffeeTask
     model = cfg.ppo.build_model(OBS_DIM, ACTION_DIM, groups=CoffeeTask.action_groups)
     ppo = PPO(model, cfg.ppo)
-    st = synthetic_storage(cfg, num_envs, g)
-    adv, ret = ppo.returns(st, torch.zeros(num_envs))
+    st = synthetic_storage(cfg, num_envs, g, model.value_dim)
+    adv, ret = ppo.returns(st, torch.zeros(num_envs, model.value_dim))
     ppo.update(st, adv, ret, g)  # warm-up
     times = []
     for _ in range(repeats):

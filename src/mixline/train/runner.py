@@ -27,8 +27,9 @@ from mixline.train.config import TrainConfig
 
 def make_train_env(cfg: TrainConfig, num_envs: int | None = None, seed: int | None = None):
     from mixline.envs.registry import make_env
+    env_kw = {**cfg.env, "group_rewards": True} if cfg.ppo.credit == "per_arm" else cfg.env
     return make_env(cfg.task, num_envs=num_envs or cfg.run.num_envs,
-                    seed=cfg.run.seed if seed is None else seed, **cfg.env)
+                    seed=cfg.run.seed if seed is None else seed, **env_kw)
 
 
 class OnPolicyRunner:
@@ -45,7 +46,8 @@ class OnPolicyRunner:
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed + 1)
         task = env.task
         self.wait = WaitSchedule(cfg.wait, task.action_groups, env.action_dim, task.passive_actions(), self.device)
-        self.storage = RolloutStorage(cfg.ppo.horizon, env.num_envs, env.obs_dim, env.action_dim, self.device)
+        self.storage = RolloutStorage(cfg.ppo.horizon, env.num_envs, env.obs_dim, env.action_dim, self.device,
+                                      self.model.value_dim)
         n, g = env.num_envs, len(task.action_groups)
         self.reached = torch.zeros((n, g), dtype=torch.bool, device=self.device)
         self.subgoal: torch.Tensor | None = None
@@ -106,15 +108,15 @@ class OnPolicyRunner:
             act_mask, loss_mask = self.wait.masks(self.subgoal, n)
             mu, value = model.mean_and_value(obs)
             actions = mu + std * torch.randn(mu.shape, generator=self.generator, device=self.device)
-            log_prob = gaussian_log_prob(actions, mu, log_std, loss_mask)
+            log_prob = gaussian_log_prob(actions, mu, log_std, loss_mask, model.credit)
             t0 = time.perf_counter()
             next_obs, reward, terminated, truncated, info = env.step(actions * act_mask)
             sim_s += time.perf_counter() - t0
-            reward = reward * cfg.reward_scale
+            reward = self._credited(reward, info) * cfg.reward_scale
             done = info["done"]
             if "final_obs" in info and bool(truncated.any()):
                 # time-out bootstrap: a truncated episode would have continued
-                reward = reward + cfg.gamma * model.value(info["final_obs"]) * truncated
+                reward = reward + cfg.gamma * model.value(info["final_obs"]) * truncated[:, None]
             st.add(obs=obs, actions=actions, loss_mask=loss_mask, log_prob=log_prob, mu=mu, values=value,
                    rewards=reward, dones=done)
             for k, v in info["reward_terms"].items():
@@ -140,6 +142,16 @@ class OnPolicyRunner:
         return {"last_values": last_values, "episodes": ep, "sim_s": sim_s,
                 "terms": {k: float(v) / steps for k, v in term_sums.items()},
                 "failure_names": [k.split("/", 1)[1] for k in info if k.startswith("failure/")]}
+
+    def _credited(self, reward: torch.Tensor, info: dict) -> torch.Tensor:
+        """(N, value_dim) rewards: the team reward, or each arm's share (per-arm credit)."""
+        if self.model.value_dim == 1:
+            return reward[:, None]
+        split = info.get("group_reward")
+        if split is None or split.shape != (reward.shape[0], self.model.value_dim):
+            raise ValueError(f"ppo.credit: per_arm needs the env to report info['group_reward'] of shape "
+                             f"(num_envs, {self.model.value_dim}) (coffee tasks: env.group_rewards=true)")
+        return split
 
     # -- training ---------------------------------------------------------------------------
     def _learn_threads(self) -> int:

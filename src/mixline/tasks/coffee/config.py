@@ -27,6 +27,9 @@ class CoffeeConfig:
     # fingers close when the around test holds (pads on both sides of the object), else open.
     gripper: Literal["learned", "auto"] = "learned"
     auto_hold: bool = False  # auto mode: a closed gripper stays closed while both fingers touch the object
+    # Also report each arm's share of the reward, info["group_reward"] (N, 2): its own terms plus half
+    # of the scene's (PPO's per-arm credit, ppo.credit: per_arm). Sums to the reward.
+    group_rewards: bool = False
     state_bank: str = ""  # .npz of saved full physics states to reset from (instead of the home pose)
     # Stage-1 success: both objects held by both fingers of their gripper and lifted this high
     # above their rest height, for this many consecutive control steps.

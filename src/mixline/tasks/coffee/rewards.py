@@ -1,14 +1,16 @@
 """Reward and penalty terms of the coffee stages, Isaac-Lab style.
 
-Every term is a small pure function `term(st, cfg, ctx) -> (N,)` of a `CoffeeState`, returning an
-*unweighted* value (per-arm terms are summed over both arms); its weight is the config key
-`w_<name>`. Penalties return non-negative magnitudes and carry negative weights. `ctx` holds what is
+Every term is a small pure function `term(st, cfg, ctx)` of a `CoffeeState`, returning an
+*unweighted* value, (N, 2) for terms of each arm (spoon arm, cup arm) and (N,) for terms of the
+scene; its weight is the config key `w_<name>`. Penalties return non-negative magnitudes and carry negative weights. `ctx` holds what is
 not physics state: "fall" (N,) bool (the task's failure flags) and "stir_delta" (N,) (the change of
 |swept angle| this step, rad; 0 when not stirring) from `Progress.stir`. Table of terms:
 docs/tasks.md.
 
-`stage_rewards` picks each env's terms by the stage it works on; in the full task it adds a stage
-offset so that any state of a later stage pays more per step than any state of an earlier one.
+`stage_rewards` picks each env's terms by the stage it works on, sums per-arm terms over the arms,
+and on request splits the reward by arm (each arm's own terms plus an equal share of the scene's:
+per-arm credit for PPO); in the full task it adds a stage offset so that any state of a later stage
+pays more per step than any state of an earlier one.
 """
 from __future__ import annotations
 
@@ -72,14 +74,14 @@ def distance(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     r = (1.0 / (1.0 + d**2)) ** 2
     r = torch.where(d < 0.06, 2 * r, r)
     r[:, 0] = torch.where(d[:, 0] < 0.02, 2 * r[:, 0], r[:, 0])
-    return r.sum(1)
+    return r
 
 
 def reach(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     """1 - tanh(d / reach_scale) per arm: a slope over the whole approach. The reference kernel
     above is flat between the home pose (TCP 11-16 cm from the grasp sites) and its 6 cm step
     (0.95 vs 0.99), so alone it gives PPO nothing to climb there."""
-    return (1.0 - torch.tanh(_grip_distance(st) / cfg.reach_scale)).sum(1)
+    return 1.0 - torch.tanh(_grip_distance(st) / cfg.reach_scale)
 
 
 def target_grip_rot(st: CoffeeState) -> torch.Tensor:
@@ -103,7 +105,7 @@ def rotation(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     tgt, cur = target_grip_rot(st), st.grip_rot
     a = (cur[..., 2] * tgt[..., 2]).sum(-1)
     b = (cur[..., 1] * tgt[..., 1]).sum(-1)
-    return (0.5 * (a.sign() * a**2 + b.sign() * b**2)).sum(1)
+    return 0.5 * (a.sign() * a**2 + b.sign() * b**2)
 
 
 def _pads_in_object(st: CoffeeState):
@@ -147,7 +149,7 @@ def _around(st: CoffeeState) -> torch.Tensor:
 
 
 def around_term(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
-    return around(st).sum(1)
+    return around(st)
 
 
 def finger(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
@@ -158,18 +160,18 @@ def finger(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     closed = ((2 * FINGER_MAX - gap) / (2 * FINGER_MAX - 2 * half[:, 0])).clamp(0, 1)
     near = _grip_distance(st) < NEAR
     scale = torch.where(near, 1.0, FAR_SCALE)
-    return (closed * scale * (around(st) >= 1.5)).sum(1)
+    return closed * scale * (around(st) >= 1.5)
 
 
 def lift(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     """Per object, held by both fingers: height above rest as a fraction of lift_height, up to 1."""
-    return (st.held * (st.obj_height / cfg.lift_height).clamp(0, 1)).sum(1)
+    return st.held * (st.obj_height / cfg.lift_height).clamp(0, 1)
 
 
 # -- stages 2 and 3: insert, stir ----------------------------------------------------------------
 def held(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
-    """Objects held by both fingers of their gripper (0..2): keeps the arms from letting go."""
-    return st.held.sum(1, dtype=torch.float64)
+    """Per arm, its object held by both fingers: keeps the arms from letting go."""
+    return st.held.double()
 
 
 def _radial(st: CoffeeState) -> torch.Tensor:
@@ -237,14 +239,15 @@ def cup_still(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
 
 # -- penalties of every stage ------------------------------------------------------------------
 def action(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
-    """Σa² over all 18 actions."""
-    return (st.actions.double() ** 2).sum(1)
+    """Σa² over each arm's 9 actions."""
+    return (st.actions.double() ** 2).unflatten(1, (2, -1)).sum(2)
 
 
 def collision(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
-    """Number of arm contacts (arm-table/shelves, arm-other object, arm-arm) above collision_force."""
-    f = torch.cat([st.arm_table_force, st.arm_other_object_force, st.arm_arm_force[:, None]], 1)
-    return (f > cfg.collision_force).sum(1, dtype=torch.float64)
+    """Per arm, its contacts (with the table/shelves, the other arm's object) above collision_force,
+    plus half an arm-arm contact above it (both arms share the blame)."""
+    own = (st.arm_table_force > cfg.collision_force).double() + (st.arm_other_object_force > cfg.collision_force)
+    return own + 0.5 * (st.arm_arm_force > cfg.collision_force)[:, None]
 
 
 def fall(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
@@ -263,7 +266,7 @@ def cup_tilt(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
 
 class Term(NamedTuple):
     fn: Callable
-    lo: float  # range of the unweighted value: bounds the stage offsets
+    lo: float  # range of the unweighted value (summed over the arms): bounds the stage offsets
     hi: float
 
 
@@ -315,22 +318,37 @@ def _offsets_tensor(cfg, device) -> torch.Tensor:
     return torch.tensor(stage_offsets(cfg), dtype=torch.float64, device=device)
 
 
+class StageRewards(NamedTuple):
+    terms: dict[str, torch.Tensor]  # weighted term -> (N,) float64, summed over the arms
+    per_arm: torch.Tensor | None  # (N, 2) float64 reward of each arm (with split_arms), sums to the total
+
+
 def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = None,
-                  stages=(0, 1, 2), offset: bool = False) -> dict[str, torch.Tensor]:
-    """Weighted terms (N,) float64 of the stage each env works on (`stage` (N,) long, 0..2, 3 = done), zero
+                  stages=(0, 1, 2), offset: bool = False, split_arms: bool = False) -> StageRewards:
+    """Weighted terms of the stage each env works on (`stage` (N,) long, 0..2, 3 = done), zero
     elsewhere, plus the common penalties; with `offset`, the "stage_offset" term of the full task.
-    `stages`: the stages whose terms are computed (a stage task needs only its own)."""
+    `stages`: the stages whose terms are computed (a stage task needs only its own). `split_arms`:
+    also each arm's reward: its own terms plus half of each scene term."""
     ctx = ctx or {}
-    out: dict[str, torch.Tensor] = {}
+    terms: dict[str, torch.Tensor] = {}
+    arms = None
+    multi = len(stages) > 1  # a stage task works on one stage only: no mask
+
+    def add(name, v):
+        nonlocal arms
+        if split_arms:
+            part = v if v.dim() == 2 else 0.5 * v[:, None].expand(-1, 2)
+            arms = part if arms is None else arms + part
+        v = v.sum(1) if v.dim() == 2 else v
+        terms[name] = terms[name] + v if name in terms else v
+
     for k in stages:
-        mask = stage == k if len(stages) > 1 else None  # a stage task works on one stage only
+        mask = stage == k if multi else None
         for name in STAGE_TERMS[k]:
             v = weight(cfg, name) * TERMS[name].fn(st, cfg, ctx)
-            v = v * mask if mask is not None else v
-            out[name] = out[name] + v if name in out else v
+            add(name, v * (mask if v.dim() == 1 else mask[:, None]) if mask is not None else v)
     for name in COMMON_TERMS:
-        out[name] = weight(cfg, name) * TERMS[name].fn(st, cfg, ctx)
+        add(name, weight(cfg, name) * TERMS[name].fn(st, cfg, ctx))
     if offset:
-        off = _offsets_tensor(cfg, stage.device)
-        out["stage_offset"] = off[stage.clamp(0, 3)]
-    return out
+        add("stage_offset", _offsets_tensor(cfg, stage.device)[stage.clamp(0, 3)])
+    return StageRewards(terms, arms)

@@ -213,7 +213,10 @@ class CoffeeTask(Task):
             ctx["stir_delta"] = torch.where(kept, prog.stir_angle.abs() - swept, 0.0)
             done = torch.where(stage == 2, extras["stir_turns"] >= c.stir_turns, held_long)
         reward_stage = torch.where(prog.stage_reached >= 3, 3, stage) if full else stage
-        terms = rewards.stage_rewards(st, c, reward_stage, ctx, stages=sorted(need), offset=full)
+        terms, per_arm = rewards.stage_rewards(st, c, reward_stage, ctx, stages=sorted(need), offset=full,
+                                               split_arms=c.group_rewards)
+        if per_arm is not None:
+            extras["group_reward"] = per_arm.float()  # (N, 2) in action_groups order
         if full:
             done &= prog.stage_reached < 3
             prog.streak = torch.where(done, 0, prog.streak)  # the next stage starts counting afresh
