@@ -12,6 +12,7 @@ team reward an arm's advantage carries the other arm's luck (measured in docs/RE
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -97,6 +98,7 @@ class PPO:
 
     def __post_init__(self):
         self.lr = self.cfg.lr
+        self.skipped_steps = 0  # minibatch steps dropped for a non-finite loss or gradient (whole run)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.lr)
 
     def returns(self, storage: RolloutStorage, last_values: torch.Tensor):
@@ -127,6 +129,7 @@ class PPO:
                     sums[k] = sums.get(k, 0.0) + v
                 steps += 1
         out = {k: v / steps for k, v in sums.items()}
+        out["ppo/skipped_steps"] = sums["ppo/skipped_steps"]  # a count, not a mean
         out["lr"] = self.lr  # after the last minibatch (what the next update starts from)
         return out
 
@@ -160,8 +163,14 @@ class PPO:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
-        self.optimizer.step()
+        skipped = not (torch.isfinite(loss) and torch.isfinite(grad_norm))
+        if skipped:  # NaN never reaches the weights (nor Adam's moments): drop this minibatch's step
+            self.skipped_steps += 1
+            warnings.warn(f"PPO: non-finite loss or gradient, minibatch update skipped ({self.skipped_steps} so far)",
+                          RuntimeWarning, stacklevel=2)
+        else:
+            self.optimizer.step()
         clip_frac = ((ratio - 1).abs() > cfg.clip).float().mean()
         return {"loss/policy": surrogate.item(), "loss/value": v_loss.item(), "loss/entropy": entropy.item(),
                 "loss/bounds": bounds.item(), "ppo/kl": kl.item(), "ppo/clip_fraction": clip_frac.item(),
-                "ppo/grad_norm": grad_norm.item(), "ppo/lr_mean": lr_used}
+                "ppo/grad_norm": grad_norm.item(), "ppo/lr_mean": lr_used, "ppo/skipped_steps": float(skipped)}

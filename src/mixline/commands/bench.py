@@ -46,15 +46,34 @@ def add_parser(subparsers) -> None:
     q.add_argument("--json", action="store_true")
     q.add_argument("--out", default=None)
     q.add_argument("--quiet", action="store_true")
+    s = targets.add_parser(
+        "soak", help="reset/step cycles with random and adversarial actions on every coffee task",
+        description="Runs CYCLES reset+STEPS cycles per task with action patterns cycling through random, "
+                    "saturated high/low, alternating extremes and random signs (and one world's velocities set to NaN "
+                    "mid-cycle, which the env must detect and reset); checks every step that no "
+                    "NaN/inf reaches observations or rewards; reports steps, resets, physics faults detected "
+                    "and memory growth after the warm-up cycles (bar: no NaN out, growth < 5%%). insert and "
+                    "stir start from scripted-expert state banks built first.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--tasks", default="coffee/grasp_lift,coffee/insert,coffee/stir,coffee/full",
+                   help="comma-separated task names")
+    s.add_argument("--num-envs", type=int, default=16)
+    s.add_argument("--cycles", type=int, default=20)
+    s.add_argument("--steps", type=int, default=200, help="batch steps per cycle")
+    s.add_argument("--warmup-cycles", type=int, default=5, help="cycles before the memory baseline is taken")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--no-inject", action="store_true", help="do not corrupt one world with NaN per cycle")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--out", default=None)
+    s.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
 
 
 def _emit(args, result: dict, table: str) -> int:
     text = json.dumps(result, indent=2)
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text + "\n")
+        from mixline.data.atomic import atomic_write_text
+        atomic_write_text(args.out, text + "\n")
     print(text if args.json else table)
     return 0
 
@@ -69,6 +88,8 @@ def run(args) -> int:
 
     if args.bench_target == "ppo":
         return _run_ppo(args, log)
+    if args.bench_target == "soak":
+        return _run_soak(args, log)
     if args.bench_target != "env":  # argparse restricts the choices; kept for direct callers
         raise ConfigError(f"unknown bench target '{args.bench_target}'")
     from mixline.bench.env_throughput import BenchConfig, format_table, run_benchmark
@@ -99,3 +120,19 @@ def _run_ppo(args, log) -> int:
                      f"{100 * t['learn_fraction']:.1f}%, other {100 * t['other_fraction']:.1f}%, "
                      f"{t['env_steps_per_s']:.0f} env steps/s")
     return _emit(args, r, "\n".join(lines))
+
+
+def _run_soak(args, log) -> int:
+    from mixline.bench.soak import format_table, run_soak
+    from mixline.envs.registry import REGISTRY
+
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    unknown = [t for t in tasks if t not in REGISTRY]
+    if unknown or not tasks:
+        raise ConfigError(f"--tasks: unknown task(s) {unknown}; registered: {sorted(REGISTRY)}")
+    if args.num_envs < 1 or args.steps < 1 or not 0 <= args.warmup_cycles < args.cycles:
+        raise ConfigError("--num-envs and --steps must be >= 1 and 0 <= --warmup-cycles < --cycles")
+    r = run_soak(tasks, args.num_envs, args.cycles, args.steps, args.warmup_cycles, args.seed, log,
+                 inject=not args.no_inject)
+    _emit(args, r, format_table(r))
+    return 0 if r["passed"] else 1

@@ -3,6 +3,12 @@
 step(actions) -> (obs, reward, terminated, truncated, info), all leading size num_envs. Envs that
 finish are reset inside the same call; their last observation is in info["final_obs"] (rows where
 info["done"] is set), so value bootstrapping at time-outs sees the true final state.
+
+Physics faults: a world whose observation or reward is not finite after a step (or that the task
+flags as "failure/physics_fault", e.g. MuJoCo reset it after a divergence) is terminated and reset
+in the same call, its reward, terms and final observation are zeroed (NaN never leaves the env),
+and it is counted: info["physics_fault"] (N,) bool and `physics_faults` (a running total). The
+other worlds are untouched.
 """
 from __future__ import annotations
 
@@ -28,6 +34,7 @@ class BatchedEnv:
         self.episode_step = torch.zeros(n, dtype=torch.long, device=self.device)
         self.episode_return = torch.zeros(n, dtype=torch.float32, device=self.device)
         self._obs = None
+        self.physics_faults = 0  # worlds found faulty and reset since construction (checkpointed)
         self.last_info: dict | None = None  # info of the last step (actors that need sub-goal flags)
 
     # -- public API -------------------------------------------------------------------------
@@ -57,6 +64,7 @@ class BatchedEnv:
         self.backend.step()
         obs = self.task.observe()
         res = self.task.evaluate()
+        fault = self._faults(obs, res)
         self.episode_step += 1
         self.episode_return += res.reward
         terminated = res.terminated
@@ -65,7 +73,8 @@ class BatchedEnv:
             truncated = truncated | res.truncated
         truncated = truncated & ~terminated
         done = terminated | truncated
-        info = {"reward_terms": res.terms, "success": res.success, "done": done, **res.extras}
+        info = {"reward_terms": res.terms, "success": res.success, "done": done, **res.extras,
+                "physics_fault": fault}
         if bool(done.any()):
             ids = torch.nonzero(done).squeeze(1)
             info["final_obs"] = obs.clone()
@@ -80,6 +89,27 @@ class BatchedEnv:
         self.last_info = info
         return obs.clone(), res.reward, terminated, truncated, info
 
+    def _faults(self, obs: torch.Tensor, res) -> torch.Tensor:
+        """(N,) worlds that faulted this step; sanitizes `obs` and `res` in place for them."""
+        fault = ~torch.isfinite(obs.sum(1) + res.reward)  # one reduction: NaN/inf survive sums
+        flagged = res.extras.get("failure/physics_fault")
+        if flagged is not None:
+            fault |= flagged
+        if bool(fault.any()):  # rare path
+            keep = ~fault
+            obs.copy_(torch.where(keep[:, None], obs, 0.0))
+            res.reward = torch.where(keep, res.reward, 0.0)
+            res.terms = {k: torch.where(keep, v, 0.0) for k, v in res.terms.items()}
+            for k, v in res.extras.items():
+                if v.is_floating_point():  # e.g. per-arm reward shares
+                    res.extras[k] = torch.where(keep.view(-1, *[1] * (v.dim() - 1)), v, 0.0)
+            res.terminated = res.terminated | fault
+            res.success = res.success & keep
+            if flagged is not None:
+                flagged |= fault
+            self.physics_faults += int(fault.sum())
+        return fault
+
     @property
     def last_obs(self) -> torch.Tensor:
         """The observation the next action responds to (after any auto-reset)."""
@@ -92,7 +122,8 @@ class BatchedEnv:
         worlds, task bookkeeping, episode counters, the reset RNG and the last observation."""
         return {"backend": self.backend.snapshot(), "task": self.task.state_dict(),
                 "episode_step": self.episode_step.clone(), "episode_return": self.episode_return.clone(),
-                "generator": self.generator.get_state(), "obs": None if self._obs is None else self._obs.clone()}
+                "generator": self.generator.get_state(), "obs": None if self._obs is None else self._obs.clone(),
+                "physics_faults": self.physics_faults}
 
     def load_state_dict(self, d: dict) -> None:
         self.backend.restore(d["backend"])
@@ -100,6 +131,7 @@ class BatchedEnv:
         self.episode_step.copy_(d["episode_step"])
         self.episode_return.copy_(d["episode_return"])
         self.generator.set_state(d["generator"])
+        self.physics_faults = int(d.get("physics_faults", 0))
         self._obs = None if d["obs"] is None else d["obs"].clone().to(self.device)
 
     def get_physics_state(self, env_ids) -> np.ndarray:

@@ -64,7 +64,8 @@ def plot_runs(runs: dict[str, str | Path], out, title: str = "") -> Path:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    from mixline.data.atomic import atomic_path
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=110, format=out.suffix.lstrip(".") or "png")
     plt.close(fig)
     return out

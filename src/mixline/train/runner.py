@@ -21,6 +21,7 @@ from mixline.algos.networks import gaussian_log_prob
 from mixline.algos.ppo import PPO
 from mixline.algos.storage import RolloutStorage
 from mixline.algos.wait import WaitSchedule, current_subgoal
+from mixline.data.atomic import atomic_write_text
 from mixline.train import checkpoint
 from mixline.train.config import TrainConfig
 
@@ -69,6 +70,7 @@ class OnPolicyRunner:
                 "wait": self.wait.state_dict(), "env": self.env.state_dict(), "obs": self.obs.clone(),
                 "reached": self.reached.clone(), "subgoal": None if self.subgoal is None else self.subgoal.clone(),
                 "recent_success": list(self.recent_success), "history": self.history,
+                "skipped_steps": self.ppo.skipped_steps,
                 "model_spec": {"obs_dim": self.env.obs_dim, "action_dim": self.env.action_dim,
                                "action_groups": dict(self.env.task.action_groups)}}
 
@@ -76,6 +78,7 @@ class OnPolicyRunner:
         self.model.load_state_dict(d["model"])
         self.ppo.optimizer.load_state_dict(d["optimizer"])
         self.ppo.lr = d["lr"]
+        self.ppo.skipped_steps = d.get("skipped_steps", 0)
         self.generator.set_state(d["generator"])
         checkpoint.set_rng_state(d["rng"])
         self.wait.load_state_dict(d["wait"])
@@ -101,6 +104,7 @@ class OnPolicyRunner:
         term_sums: dict[str, torch.Tensor] = {}
         episodes = {"return": [], "length": [], "success": [], "reached": [], "failure": []}
         sim_s = 0.0
+        faults = 0
         obs = self.obs
         log_std = model.log_std.expand(n, -1)
         std = log_std.exp()
@@ -114,6 +118,8 @@ class OnPolicyRunner:
             sim_s += time.perf_counter() - t0
             reward = self._credited(reward, info) * cfg.reward_scale
             done = info["done"]
+            if "physics_fault" in info:
+                faults += int(info["physics_fault"].sum())
             if "final_obs" in info and bool(truncated.any()):
                 # time-out bootstrap: a truncated episode would have continued
                 reward = reward + cfg.gamma * model.value(info["final_obs"]) * truncated[:, None]
@@ -139,7 +145,7 @@ class OnPolicyRunner:
         last_values = model.value(obs)
         ep = {k: torch.cat(v) for k, v in episodes.items() if v}
         steps = cfg.horizon * n
-        return {"last_values": last_values, "episodes": ep, "sim_s": sim_s,
+        return {"last_values": last_values, "episodes": ep, "sim_s": sim_s, "faults": faults,
                 "terms": {k: float(v) / steps for k, v in term_sums.items()},
                 "failure_names": [k.split("/", 1)[1] for k in info if k.startswith("failure/")]}
 
@@ -191,6 +197,9 @@ class OnPolicyRunner:
         record.update({f"reward/{k}": v for k, v in ro["terms"].items()})
         record.update(stats)
         record["ppo/std"] = self.model.std.mean().item()
+        record["faults/physics"] = ro["faults"]  # worlds reset after a physics fault this iteration
+        record["faults/physics_total"] = getattr(self.env, "physics_faults", 0)
+        record["faults/skipped_updates_total"] = self.ppo.skipped_steps
         total = t2 - t0
         record.update({"perf/env_steps_per_s": self.storage.horizon * self.env.num_envs / total,
                        "perf/sim_fraction": ro["sim_s"] / total, "perf/learn_fraction": (t2 - t1) / total,
@@ -227,10 +236,9 @@ class OnPolicyRunner:
         the end. SIGINT/SIGTERM finish the current iteration, save and stop ("interrupted"); a
         second SIGINT stops at once (the last periodic checkpoint stands). Returns the stop reason."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=1))
+        atomic_write_text(self.run_dir / "config.json", json.dumps(self.cfg.to_dict(), indent=1))
         # history.jsonl mirrors the checkpoint (a resumed run drops what came after it)
-        with open(self.run_dir / "history.jsonl", "w") as f:
-            f.writelines(json.dumps(r) + "\n" for r in self.history)
+        atomic_write_text(self.run_dir / "history.jsonl", "".join(json.dumps(r) + "\n" for r in self.history))
         stop = {"signal": None}
 
         def on_signal(signum, frame):
