@@ -14,8 +14,9 @@ def check_episode_args(args) -> None:
         raise ConfigError(f"--episodes must be positive, got {args.episodes}")
     if args.num_envs <= 0:
         raise ConfigError(f"--num-envs must be positive, got {args.num_envs}")
-    if args.video and Path(args.video).suffix.lower() not in (".mp4", ".gif"):
-        raise ConfigError(f"--video must end in .mp4 or .gif, got '{Path(args.video).name}'")
+    video = getattr(args, "video", None)
+    if video and Path(video).suffix.lower() not in (".mp4", ".gif"):
+        raise ConfigError(f"--video must end in .mp4 or .gif, got '{Path(video).name}'")
 
 
 def video_recorder(path, env):

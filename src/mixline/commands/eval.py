@@ -39,30 +39,12 @@ def add_parser(subparsers) -> None:
     p.set_defaults(run=run)
 
 
-class PolicyActor:
-    """Deterministic policy on the env's last observation, with the wait schedule's masks."""
-
-    def __init__(self, env, policy, wait=None):
-        self.env, self.policy, self.wait = env, policy, wait
-
-    def act(self):
-        import torch
-
-        from mixline.algos.wait import current_subgoal
-        with torch.no_grad():
-            a = self.policy(self.env.last_obs)
-        if self.wait is None:
-            return a
-        act_mask, _ = self.wait.masks(current_subgoal(self.env.last_info), self.env.num_envs)
-        return a * act_mask
-
-
 def run(args) -> int:
     check_episode_args(args)
     import torch
 
-    from mixline.algos.wait import WaitConfig, WaitSchedule
     from mixline.envs.registry import make_env
+    from mixline.train.actor import PolicyActor, check_policy_fits, wait_schedule
     from mixline.evaluation import run_episodes, save_success_bank, summarize
     from mixline.train.config import parse_sets
     from mixline.train.export import export_onnx, export_torchscript, load_policy
@@ -83,16 +65,12 @@ def run(args) -> int:
     elif not env_kw.get("state_bank"):
         raise ConfigError(f"{task} starts from a state bank: pass --state-bank FILE")
     env = make_env(task, num_envs=args.num_envs, seed=args.seed, **env_kw)
-    if env.obs_dim != policy.model.obs_dim or env.action_dim != policy.model.action_dim:
+    try:
+        check_policy_fits(env, policy, task)
+    except ConfigError:
         env.close()
-        raise ConfigError(f"checkpoint policy maps {policy.model.obs_dim} -> {policy.model.action_dim}, "
-                          f"{task} has obs {env.obs_dim}, actions {env.action_dim}")
-    if args.wait_rule == "auto":  # the phase and rule the checkpoint was at
-        wait = WaitSchedule(cfg.wait, env.task.action_groups, env.action_dim, env.task.passive_actions(), env.device)
-        wait.load_state_dict({**ckpt["wait"], "recent": []})
-    else:  # every arm acts; only the in-episode rule is forced on or off
-        wait = WaitSchedule(WaitConfig(hold=args.wait_rule == "on"), env.task.action_groups, env.action_dim,
-                            env.task.passive_actions(), env.device)
+        raise
+    wait = wait_schedule(env, cfg, ckpt, args.wait_rule)
     try:
         writer, on_step = video_recorder(args.video, env) if args.video else (None, None)
         try:
