@@ -90,6 +90,25 @@ def test_reach_slopes_all_the_way_from_the_home_distance(st, cfg):
     assert vals[1] - vals[0] > 0.05  # where the reference kernel is flat (0.95 vs 0.99)
 
 
+def test_grasp_pose_peaks_only_in_the_exact_grasp_pose(st, cfg):
+    g = at_grasp(st)
+    best = f(R.grasp_pose(g, cfg))
+    assert best == pytest.approx(2.0)
+    near = []
+    for d in (0.02, 0.01, 0.005, 0.0):  # still climbing in the last centimetre
+        p = g.grip_pos.clone()
+        p[..., 2] += d
+        near.append(f(R.grasp_pose(g.replace(grip_pos=p), cfg)))
+    assert increasing(near) and near[1] < 0.6 * best
+    c, s_ = math.cos(math.radians(10)), math.sin(math.radians(10))
+    rot_z = torch.tensor([[c, -s_, 0], [s_, c, 0], [0, 0, 1]], dtype=torch.float64)
+    for r in (rot_x(10), rot_z):  # a hand tilted or turned by 10 deg at the grasp site is paid much less
+        assert f(R.grasp_pose(g.replace(grip_rot=g.grip_rot @ r), cfg)) < 0.8 * best
+    flipped = g.grip_rot.clone()
+    flipped[..., :2] = -flipped[..., :2]  # fingers swapped (180 deg about the approach): same pose
+    assert f(R.grasp_pose(g.replace(grip_rot=flipped), cfg)) == pytest.approx(best)
+
+
 def test_rotation_is_maximal_in_the_grasp_frame(st):
     # The resting objects' target frames are exactly grasp_frame.
     tgt = R.target_grip_rot(st)[0]
@@ -329,9 +348,10 @@ def test_env_reward_is_the_sum_of_the_reported_terms(name):
     for _ in range(3):
         _, reward, *_, info = env.step(torch.rand(2, 18, generator=env.generator) * 2 - 1)
     terms = info["reward_terms"]
-    expect = set(R.STAGE_TERMS[stage] + R.COMMON_TERMS)
+    on = lambda names: {n for n in names if R.weight(env.task.cfg, n) != 0}  # zero weights are skipped
+    expect = on(R.STAGE_TERMS[stage] + R.COMMON_TERMS)
     if name == "coffee/full":
-        expect = {n for names in R.STAGE_TERMS for n in names} | set(R.COMMON_TERMS) | {"stage_offset"}
+        expect = on({n for names in R.STAGE_TERMS for n in names} | set(R.COMMON_TERMS)) | {"stage_offset"}
     assert set(terms) == expect
     assert torch.allclose(reward, torch.stack(list(terms.values())).sum(0).float())
     assert torch.allclose(info["group_reward"].sum(1), reward, atol=1e-5)  # the arms' shares add up
@@ -343,7 +363,7 @@ def test_weights_are_config_keys_of_any_sign():
     env = mixline.make_env("coffee/grasp_lift", 1, seed=0, w_distance=-1.0, w_action=0)
     env.reset()
     _, _, _, _, info = env.step(torch.zeros(1, 18))
-    assert float(info["reward_terms"]["distance"][0]) < 0 and float(info["reward_terms"]["action"][0]) == 0
+    assert float(info["reward_terms"]["distance"][0]) < 0 and "action" not in info["reward_terms"]  # 0 = off
     env.close()
     with pytest.raises(ConfigError):
         mixline.make_env("coffee/grasp_lift", 1, w_lift=float("nan"))

@@ -6,11 +6,12 @@ defaults:
   env: {gripper: auto, truncate_on_success: true}
 tasks:
   coffee/grasp_lift:
-    wait:
-      phases:
-        - {name: spoon, learn: [spoon_arm], advance_success: 0.8, max_iterations: 1500}
-        - {name: cup, learn: [cup_arm], advance_success: 0.8, max_iterations: 2500}
-        - {name: both, learn: [spoon_arm, cup_arm]}
+    # Per-arm credit and the grasp_pose term: docs/training.md and docs/RESULTS.md (runs table).
+    # Wait training here is the in-episode rule (an arm holding its lifted object keeps still until
+    # the other has lifted its own); sequential arm phases cost the 90-minute budget twice over.
+    ppo: {credit: per_arm}
+    env: {w_grasp_pose: 4.0}
+    wait: {phases: []}
   coffee/insert: {wait: {phases: []}}
   coffee/stir: {wait: {phases: []}}
   coffee/full: {wait: {phases: []}}

@@ -44,10 +44,15 @@ def _safe(obj):
     return obj
 
 
-def save(path, payload: dict) -> Path:
+def save_raw(path, payload: dict) -> Path:
+    """Atomically write `payload` (tensors, numbers, strings, containers) as a weights_only-loadable file."""
     with atomic_path(path) as tmp:
-        torch.save(_safe({"format": FORMAT, **payload}), tmp)
+        torch.save(_safe(payload), tmp)
     return Path(path)
+
+
+def save(path, payload: dict) -> Path:
+    return save_raw(path, {"format": FORMAT, **payload})
 
 
 def save_policy(path, payload: dict) -> Path:
@@ -59,11 +64,9 @@ def save_policy(path, payload: dict) -> Path:
     return Path(path)
 
 
-def load(path, policy_ok: bool = False) -> dict:
-    """A training checkpoint (file or run folder); with `policy_ok`, a slim policy checkpoint too."""
+def load_raw(path) -> dict:
+    """A checkpoint file loaded with weights_only=True (code objects refused), with clear errors."""
     path = Path(path)
-    if path.is_dir():
-        path = path / "checkpoints" / "latest.pt"
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
@@ -72,6 +75,18 @@ def load(path, policy_ok: bool = False) -> dict:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise ConfigError(f"checkpoint {path} cannot be read (truncated, foreign, or holding code "
                           f"objects, which are refused): {first}") from err
+    if not isinstance(ckpt, dict):
+        raise ConfigError(f"{path} is not a mixline checkpoint")
+    ckpt["path"] = str(path)
+    return ckpt
+
+
+def load(path, policy_ok: bool = False) -> dict:
+    """A training checkpoint (file or run folder); with `policy_ok`, a slim policy checkpoint too."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "checkpoints" / "latest.pt"
+    ckpt = load_raw(path)
     formats = (FORMAT, POLICY_FORMAT) if policy_ok else (FORMAT,)
     if not isinstance(ckpt, dict) or ckpt.get("format") not in formats:
         what = "a mixline training or policy checkpoint" if policy_ok else "a mixline training checkpoint"

@@ -90,7 +90,7 @@ def build(task: str, sections: dict, preset: str = "") -> TrainConfig:
                        env=dict(env), preset=preset)
 
 
-def _merge(base: dict, over: dict) -> dict:
+def merge_sections(base: dict, over: dict) -> dict:
     out = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
     for sec, values in over.items():
         if isinstance(values, dict) and isinstance(out.get(sec), dict):
@@ -100,7 +100,7 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
-def parse_sets(items: list[str]) -> dict:
+def parse_sets(items: list[str], sections: tuple[str, ...] = SECTIONS) -> dict:
     """['ppo.lr=1e-4', 'wait=off'] -> {'ppo': {'lr': 1e-4}, 'wait': {'mode': 'off'}}."""
     out: dict = {}
     for item in items or []:
@@ -113,27 +113,27 @@ def parse_sets(items: list[str]) -> dict:
         if isinstance(value, bool) and key == "wait.mode":  # YAML reads on/off as booleans
             value = "on" if value else "off"
         if "." not in key:
-            raise ConfigError(f"--set key '{key}' must be section.key with section one of {list(SECTIONS)}")
+            raise ConfigError(f"--set key '{key}' must be section.key with section one of {list(sections)}")
         sec, name = key.split(".", 1)
-        if sec not in SECTIONS:
-            raise ConfigError(f"--set key '{key}': unknown section '{sec}' (known: {list(SECTIONS)})")
+        if sec not in sections:
+            raise ConfigError(f"--set key '{key}': unknown section '{sec}' (known: {list(sections)})")
         out.setdefault(sec, {})[name] = value
     return out
 
 
-def load_preset(preset: str, task: str) -> dict:
-    path = Path(preset) if preset.endswith((".yaml", ".yml")) else PRESET_DIR / f"{preset}.yaml"
+def load_preset(preset: str, task: str, directory: Path = PRESET_DIR) -> dict:
+    path = Path(preset) if preset.endswith((".yaml", ".yml")) else directory / f"{preset}.yaml"
     if not path.is_file():
-        known = sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+        known = sorted(p.stem for p in directory.glob("*.yaml"))
         raise ConfigError(f"unknown preset '{preset}' (no file {path}; known presets: {known})")
     data = yaml.safe_load(path.read_text()) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"preset file {path} must hold a mapping")
     tasks = data.get("tasks", {}) or {}
-    sections = _merge(data.get("defaults", {}) or {}, tasks.get(task, {}) or {})
+    sections = merge_sections(data.get("defaults", {}) or {}, tasks.get(task, {}) or {})
     return sections
 
 
 def make_config(task: str, preset: str, sets: list[str] | None = None) -> TrainConfig:
-    sections = _merge(load_preset(preset, task), parse_sets(sets or []))
+    sections = merge_sections(load_preset(preset, task), parse_sets(sets or []))
     return build(task, sections, preset=preset)

@@ -61,8 +61,11 @@ class CoffeeConfig:
     insert_target_depth: float = 0.04  # m below the rim where insert_depth saturates
     stage_bonus: float = 1.0  # full task: margin by which a later stage out-pays an earlier one, per step
     reach_scale: float = 0.1  # m: length scale of the reach term's tanh kernel
+    grasp_pose_scale: float = 0.02  # m: length scale of the grasp_pose term (distance + lever x angles)
+    grasp_pose_lever: float = 0.05  # m per rad: how much an angle error counts against the distance
     w_distance: float = 2.0  # stage 1 (reference weights, lift re-scaled; reach added)
     w_reach: float = 2.0
+    w_grasp_pose: float = 0.0  # off by default (reference reward); the cpu PPO preset turns it on
     w_rotation: float = 0.5
     w_around: float = 0.25
     w_finger: float = 5.0
@@ -105,6 +108,8 @@ class CoffeeConfig:
         require(self.insert_approach_scale > 0,
                 f"config key 'insert_approach_scale' must be > 0, got {self.insert_approach_scale}")
         require(self.reach_scale > 0, f"config key 'reach_scale' must be > 0, got {self.reach_scale}")
+        require(self.grasp_pose_scale > 0, f"config key 'grasp_pose_scale' must be > 0, got {self.grasp_pose_scale}")
+        require(self.grasp_pose_lever >= 0, f"config key 'grasp_pose_lever' must be >= 0, got {self.grasp_pose_lever}")
         require(self.stir_max_force > 0, f"config key 'stir_max_force' must be > 0, got {self.stir_max_force}")
         for key in self.__dataclass_fields__:
             if key.startswith("w_"):

@@ -108,6 +108,20 @@ def rotation(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     return 0.5 * (a.sign() * a**2 + b.sign() * b**2)
 
 
+def grasp_pose(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """1 - tanh(e / grasp_pose_scale) per arm, e = d + grasp_pose_lever·(θ_approach + θ_fingers): how
+    exactly the hand sits in the grasp pose, with the angles (rad) between the TCP's approach axes
+    and between its finger axes (either direction: the gripper is symmetric) and the target's. The
+    reach kernel is nearly flat in the last centimetre and the rotation kernel (squared cosines) in
+    the last 15 degrees, where a hand hovering just off the grasp pose with a slightly turned or
+    tilted gripper has its pads beside the handle or on the cup's rim instead of around it."""
+    tgt, cur = target_grip_rot(st), st.grip_rot
+    cos_z = (cur[..., 2] * tgt[..., 2]).sum(-1).clamp(-1.0, 1.0)
+    cos_y = (cur[..., 1] * tgt[..., 1]).sum(-1).abs().clamp(max=1.0)
+    e = _grip_distance(st) + cfg.grasp_pose_lever * (torch.acos(cos_z) + torch.acos(cos_y))
+    return 1.0 - torch.tanh(e / cfg.grasp_pose_scale)
+
+
 def _pads_in_object(st: CoffeeState):
     """Pads of each arm in its object's grasp frame, as (N, 2 arms, 2 pads, 3) coordinates
     (closing axis, across, along), with each object's half-extents (2, 3) along the same axes.
@@ -272,6 +286,7 @@ class Term(NamedTuple):
 
 TERMS: dict[str, Term] = {
     "distance": Term(distance, 0, 6), "reach": Term(reach, 0, 2), "rotation": Term(rotation, -2, 2), "around": Term(around_term, 0, 3),
+    "grasp_pose": Term(grasp_pose, 0, 2),
     "finger": Term(finger, 0, 2), "lift": Term(lift, 0, 2),
     "held": Term(held, 0, 2), "insert_approach": Term(insert_approach, 0, 1), "insert_xy": Term(insert_xy, 0, 1), "insert_align": Term(insert_align, 0, 1),
     "insert_depth": Term(insert_depth, 0, 1), "cup_upright": Term(cup_upright, 0, 1),
@@ -281,7 +296,7 @@ TERMS: dict[str, Term] = {
     "cup_tilt": Term(cup_tilt, 0, math.pi),
 }
 STAGE_TERMS = (
-    ("distance", "reach", "rotation", "around", "finger", "lift"),
+    ("distance", "reach", "rotation", "around", "grasp_pose", "finger", "lift"),
     ("held", "insert_approach", "insert_xy", "insert_align", "insert_depth", "cup_upright"),
     ("held", "stir_inside", "stir_progress", "stir_force", "cup_still", "cup_upright"),
 )
@@ -345,10 +360,13 @@ def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = 
     for k in stages:
         mask = stage == k if multi else None
         for name in STAGE_TERMS[k]:
+            if weight(cfg, name) == 0:  # switched off: not computed, not reported
+                continue
             v = weight(cfg, name) * TERMS[name].fn(st, cfg, ctx)
             add(name, v * (mask if v.dim() == 1 else mask[:, None]) if mask is not None else v)
     for name in COMMON_TERMS:
-        add(name, weight(cfg, name) * TERMS[name].fn(st, cfg, ctx))
+        if weight(cfg, name) != 0:
+            add(name, weight(cfg, name) * TERMS[name].fn(st, cfg, ctx))
     if offset:
         add("stage_offset", _offsets_tensor(cfg, stage.device)[stage.clamp(0, 3)])
     return StageRewards(terms, arms)

@@ -1,0 +1,221 @@
+"""Offline training (CQL on SAC, or behaviour cloning) from a Minari dataset.
+
+`OfflineConfig` has a `run` and a `cql` section with YAML presets in configs/offline/ and `--set`
+overrides, like `TrainConfig`. `OfflineRunner` loads the dataset's flat view once into tensors,
+sets the observation normalizer from the dataset's statistics, draws minibatches from its own
+generator, logs fixed metric names to history.jsonl and TensorBoard, and writes atomic checkpoints
+with the whole state (networks, optimizers, temperatures, RNGs, history) so `--resume` continues
+exactly. SIGINT/SIGTERM finish the update, save and stop.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from mixline.algos.cql import CQL, CQLConfig
+from mixline.config import ConfigError, apply_overrides, require
+from mixline.data.atomic import atomic_write_text
+from mixline.train import checkpoint
+from mixline.train.config import PRESET_DIR, load_preset, merge_sections, parse_sets
+
+OFFLINE_PRESETS = PRESET_DIR.parent / "offline"
+SECTIONS = ("run", "cql")
+FORMAT = "mixline-offline-v1"
+BATCH_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
+
+
+@dataclass(frozen=True)
+class OfflineRunConfig:
+    updates: int = 20000
+    seed: int = 0
+    threads: int = 0  # torch threads (0 = all cores)
+    log_every: int = 100
+    checkpoint_every: int = 1000
+    max_minutes: float = 0.0  # wall-clock budget (0 = none)
+
+    def validate(self) -> None:
+        for key in ("updates", "log_every", "checkpoint_every"):
+            require(getattr(self, key) >= 1, f"config key 'run.{key}' must be >= 1, got {getattr(self, key)}")
+        require(self.max_minutes >= 0, f"config key 'run.max_minutes' must be >= 0, got {self.max_minutes}")
+
+
+@dataclass(frozen=True)
+class OfflineConfig:
+    dataset: str
+    run: OfflineRunConfig = field(default_factory=OfflineRunConfig)
+    cql: CQLConfig = field(default_factory=CQLConfig)
+    preset: str = ""
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["cql"]["hidden"] = list(self.cql.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> OfflineConfig:
+        return build_offline(d["dataset"], {k: d.get(k, {}) for k in SECTIONS}, d.get("preset", ""))
+
+
+def build_offline(dataset: str, sections: dict, preset: str = "") -> OfflineConfig:
+    unknown = set(sections) - set(SECTIONS)
+    if unknown:
+        raise ConfigError(f"unknown config section(s) {sorted(unknown)} (known: {list(SECTIONS)})")
+    cql = dict(sections.get("cql", {}) or {})
+    if "hidden" in cql:
+        h = cql["hidden"]
+        if not isinstance(h, (list, tuple)) or not all(isinstance(x, int) and not isinstance(x, bool) for x in h):
+            raise ConfigError(f"config key 'cql.hidden' must be a list of integers, got {h!r}")
+        cql["hidden"] = tuple(h)
+    return OfflineConfig(dataset=str(dataset),
+                         run=apply_overrides(OfflineRunConfig(), sections.get("run", {}) or {}, "run config"),
+                         cql=apply_overrides(CQLConfig(), cql, "cql config"), preset=preset)
+
+
+def make_offline_config(dataset: str, preset: str, sets: list[str] | None = None) -> OfflineConfig:
+    sections = merge_sections(load_preset(preset, "", OFFLINE_PRESETS), parse_sets(sets or [], SECTIONS))
+    return build_offline(dataset, sections, preset)
+
+
+class OfflineRunner:
+    def __init__(self, cfg: OfflineConfig, run_dir, log=None, writer: bool = True):
+        from mixline.data.dataset import dataset_meta, load_flat, open_dataset
+        self.cfg, self.run_dir, self.log = cfg, Path(run_dir), log or (lambda m: None)
+        flat = load_flat(cfg.dataset)
+        self.meta = dataset_meta(open_dataset(cfg.dataset))
+        self.data = {k: torch.as_tensor(flat[k]) for k in BATCH_KEYS}
+        self.size = len(self.data["actions"])
+        if self.size < 2:
+            raise ConfigError(f"dataset {cfg.dataset} has {self.size} transitions; need at least 2")
+        self.obs_dim, self.action_dim = self.data["observations"].shape[1], self.data["actions"].shape[1]
+        torch.manual_seed(cfg.run.seed)
+        self.algo = CQL(cfg.cql, self.obs_dim, self.action_dim)
+        self.algo.actor.obs_norm.update(self.data["observations"])  # dataset statistics, fixed from here
+        self.generator = torch.Generator().manual_seed(cfg.run.seed + 1)
+        self.elapsed_s = 0.0
+        self.history: list[dict] = []
+        self._writer_enabled, self.writer = writer, None
+
+    @property
+    def steps(self) -> int:
+        return self.algo.steps
+
+    def state_dict(self) -> dict:
+        return {"format": FORMAT, "config": self.cfg.to_dict(), "algo": self.algo.state_dict(),
+                "generator": self.generator.get_state(),
+                "rng": checkpoint.rng_state(), "elapsed_s": self.elapsed_s, "history": self.history,
+                "model_spec": {"obs_dim": self.obs_dim, "action_dim": self.action_dim},
+                "dataset_meta": json.dumps(self.meta, default=str)}
+
+    def load_state_dict(self, d: dict) -> None:
+        spec = d["model_spec"]
+        if (spec["obs_dim"], spec["action_dim"]) != (self.obs_dim, self.action_dim):
+            raise ConfigError(f"checkpoint maps {spec['obs_dim']} -> {spec['action_dim']}, the dataset has "
+                              f"observations {self.obs_dim} and actions {self.action_dim}")
+        self.algo.load_state_dict(d["algo"])
+        self.generator.set_state(d["generator"])
+        checkpoint.set_rng_state(d["rng"])
+        self.elapsed_s, self.history = d["elapsed_s"], list(d["history"])
+
+    def save(self) -> Path:
+        return checkpoint.save_raw(self.run_dir / "checkpoints" / "latest.pt", self.state_dict())
+
+    def batch(self) -> dict[str, torch.Tensor]:
+        idx = torch.randint(self.size, (self.cfg.cql.batch_size,), generator=self.generator)
+        return {k: v[idx] for k, v in self.data.items()}
+
+    def done_reason(self) -> str | None:
+        r = self.cfg.run
+        if self.steps >= r.updates:
+            return "updates"
+        if r.max_minutes and self.elapsed_s >= 60 * r.max_minutes:
+            return "max_minutes"
+        return None
+
+    def _record(self, sums: dict, n: int, dt: float) -> dict:
+        rec = {"update": self.steps, "elapsed_s": round(self.elapsed_s, 3),
+               **{k: v / n for k, v in sums.items()}, "perf/updates_per_s": n / dt if dt > 0 else 0.0}
+        self.history.append(rec)
+        with open(self.run_dir / "history.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        if self._writer_enabled:
+            if self.writer is None:
+                from torch.utils.tensorboard import SummaryWriter
+                self.writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.steps)
+            for k, v in rec.items():
+                if k != "update" and isinstance(v, (int, float)) and math.isfinite(v):
+                    self.writer.add_scalar(k, v, self.steps)
+        return rec
+
+    def train(self, progress=None) -> str:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.run_dir / "config.json", json.dumps(self.cfg.to_dict(), indent=1))
+        atomic_write_text(self.run_dir / "history.jsonl", "".join(json.dumps(r) + "\n" for r in self.history))
+        torch.set_num_threads(self.cfg.run.threads or torch.get_num_threads())
+        stop = {"signal": None}
+
+        def on_signal(signum, frame):
+            stop["signal"] = signum
+
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        sums: dict[str, float] = {}
+        n, t_log = 0, time.perf_counter()
+        reason = self.done_reason()
+        try:
+            while reason is None:
+                t0 = time.perf_counter()
+                stats = self.algo.update(self.batch())
+                self.elapsed_s += time.perf_counter() - t0
+                for k, v in stats.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                n += 1
+                if self.steps % self.cfg.run.log_every == 0:
+                    rec = self._record(sums, n, time.perf_counter() - t_log)
+                    sums, n, t_log = {}, 0, time.perf_counter()
+                    if progress is not None:
+                        progress(rec)
+                if self.steps % self.cfg.run.checkpoint_every == 0:
+                    self.save()
+                reason = "interrupted" if stop["signal"] is not None else self.done_reason()
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+            if self.writer is not None:
+                self.writer.flush()
+        self.save()
+        return reason
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def load_offline(path) -> dict:
+    """An offline checkpoint (file or run folder), safely loaded."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "checkpoints" / "latest.pt"
+    ckpt = checkpoint.load_raw(p)
+    if ckpt.get("format") != FORMAT:
+        raise ConfigError(f"{p} is not a mixline offline checkpoint (format {FORMAT})")
+    return ckpt
+
+
+def load_offline_policy(path):
+    """(deterministic actor with its normalizer, config, checkpoint) of an offline run."""
+    from mixline.algos.cql import TanhGaussianActor
+    ckpt = load_offline(path)
+    cfg = OfflineConfig.from_dict(ckpt["config"])
+    spec = ckpt["model_spec"]
+    actor = TanhGaussianActor(spec["obs_dim"], spec["action_dim"], list(cfg.cql.hidden), cfg.cql.activation)
+    actor.load_state_dict(ckpt["algo"]["actor"])
+    return actor.eval(), cfg, ckpt
