@@ -103,7 +103,7 @@ class CQLConfig:
     target_gap: float = 5.0
     alpha_prime_lr: float = 3e-4
     bc_steps: int = 0  # actor warm start by behaviour cloning
-    reward_scale: float = 1.0
+    reward_scale: float = 0.01  # as PPO's: coffee/full pays up to ~70 per step (stage offsets)
     max_grad_norm: float = 0.0  # 0 = no clipping
 
     def validate(self) -> None:

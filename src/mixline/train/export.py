@@ -39,17 +39,24 @@ def load_policy(path) -> tuple[DeterministicPolicy, TrainConfig, dict]:
     return DeterministicPolicy(model).eval(), cfg, ckpt
 
 
-def export_torchscript(policy: DeterministicPolicy, path) -> Path:
+def _example(policy: nn.Module) -> torch.Tensor:
+    """One zero observation for tracing: PPO policies wrap their model, offline actors are one."""
+    obs_dim = policy.obs_dim if hasattr(policy, "obs_dim") else policy.model.obs_dim
+    return torch.zeros(1, obs_dim)
+
+
+def export_torchscript(policy: nn.Module, path) -> Path:
+    """`policy`: raw observation -> action, normalizer inside (DeterministicPolicy, offline actor)."""
     from mixline.data.atomic import atomic_path
     with warnings.catch_warnings():  # torch >= 2.9 flags TorchScript as deprecated; it still works
         warnings.simplefilter("ignore", DeprecationWarning)
-        scripted = torch.jit.trace(policy, torch.zeros(1, policy.model.obs_dim), check_trace=False)
+        scripted = torch.jit.trace(policy, _example(policy), check_trace=False)
     with atomic_path(path) as tmp:
         scripted.save(str(tmp))
     return Path(path)
 
 
-def export_onnx(policy: DeterministicPolicy, path) -> Path | None:
+def export_onnx(policy: nn.Module, path) -> Path | None:
     """ONNX file, or None when this torch has no working ONNX exporter (it needs `onnx`)."""
     try:
         import onnx  # noqa: F401
@@ -58,7 +65,7 @@ def export_onnx(policy: DeterministicPolicy, path) -> Path | None:
     from mixline.data.atomic import atomic_path
     with atomic_path(path) as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(policy, (torch.zeros(1, policy.model.obs_dim),), str(tmp), input_names=["obs"],
+        torch.onnx.export(policy, (_example(policy),), str(tmp), input_names=["obs"],
                           output_names=["action"], dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}},
                           dynamo=False)
     return Path(path)

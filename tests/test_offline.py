@@ -1,0 +1,143 @@
+"""CQL on SAC and behaviour cloning: the squashed-Gaussian density, the conservative gap, the dual
+update, BC recovering the data's actions, the offline runner's exact resume and the CLI."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from mixline.algos.cql import CQL, CQLConfig, TanhGaussianActor
+from mixline.data.dataset import write_dataset
+from mixline.data.recorder import Episode
+from mixline.train.offline import OfflineRunner, build_offline
+
+pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny networks: more threads only add overhead
+    yield
+    torch.set_num_threads(threads)
+
+
+def _dataset(path, episodes=8, length=25, seed=0):
+    """Point mass: obs (x, y, 1), expert action = clip(-x, -y) (toward the origin), reward -|pos|."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for k in range(episodes):
+        pos = rng.uniform(-1, 1, 2)
+        obs, act, rew = [], [], []
+        for _ in range(length):
+            obs.append([*pos, 1.0])
+            a = np.clip(-pos + 0.05 * rng.standard_normal(2), -1, 1)
+            act.append(a)
+            pos = pos + 0.2 * a
+            rew.append(-np.linalg.norm(pos))
+        obs.append([*pos, 1.0])
+        L = length
+        eps.append(Episode(np.array(obs, np.float32), np.array(act, np.float32), np.array(rew, np.float32),
+                           np.zeros(L, bool), np.r_[np.zeros(L - 1, bool), True], np.zeros(L, np.int64),
+                           np.zeros(L, np.int64), False, k, seed))
+    return write_dataset(path, "test/point-v0", eps, "test/point", {}, 3, 2, ["scripted"])
+
+
+def test_squashed_gaussian_log_prob_matches_torch_distributions():
+    actor = TanhGaussianActor(3, 2, [8], "elu")
+    obs = torch.randn(5, 3)
+    a, logp = actor.sample(obs)
+    mu, log_std = actor._dist(obs)
+    dist = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mu, log_std.exp()), [torch.distributions.TanhTransform()])
+    assert torch.allclose(logp, dist.log_prob(a).sum(-1), atol=1e-3)
+    assert torch.allclose(actor.log_prob(obs, a), logp, atol=1e-3)
+    assert (a.abs() < 1).all() and actor(obs).shape == (5, 2)
+
+
+def _batch(n=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.cat([torch.rand(n, 2, generator=g) * 2 - 1, torch.ones(n, 1)], 1)
+    act = (-obs[:, :2]).clamp(-1, 1)
+    return {"observations": obs, "actions": act, "rewards": -obs[:, :2].norm(dim=1),
+            "next_observations": torch.cat([obs[:, :2] + 0.2 * act, torch.ones(n, 1)], 1),
+            "terminals": torch.zeros(n, dtype=torch.bool)}
+
+
+def test_cql_pushes_dataset_actions_above_unseen_ones():
+    torch.manual_seed(0)
+    b = _batch()
+    algo = CQL(CQLConfig(hidden=(32, 32), num_actions=8, lagrange=False, min_q_weight=5.0, actor_lr=1e-3), 3, 2)
+    algo.actor.obs_norm.update(b["observations"])
+    for _ in range(300):
+        stats = algo.update(b)
+    with torch.no_grad():
+        q_data = torch.min(*algo.critic(b["observations"], b["actions"]))
+        rand = torch.rand(64, 16, 2) * 2 - 1
+        q_rand = torch.min(*algo.critic(b["observations"], rand)).mean(1)
+    assert (q_data > q_rand).float().mean() > 0.9  # conservative: unseen actions are valued lower
+    assert math.isfinite(stats["loss/bellman"]) and stats["cql/gap"] > 0
+
+
+def test_lagrange_alpha_prime_rises_while_the_gap_exceeds_its_target():
+    torch.manual_seed(0)
+    b = _batch()
+    for target, direction in ((0.0, 1), (1e4, -1)):  # gap > 0 = target: raise; gap << 1e4: lower
+        algo = CQL(CQLConfig(hidden=(16,), num_actions=4, target_gap=target, alpha_prime_lr=1e-2), 3, 2)
+        before = algo.log_alpha_prime.item()
+        for _ in range(5):
+            algo.update(b)
+        assert (algo.log_alpha_prime.item() - before) * direction > 0
+
+
+def test_bc_recovers_the_datas_actions(tmp_path):
+    path = _dataset(tmp_path / "d")
+    cfg = build_offline(str(path), {"run": {"updates": 600, "log_every": 200, "checkpoint_every": 600},
+                                    "cql": {"algo": "bc", "hidden": [64, 64], "batch_size": 64, "actor_lr": 5e-3}})
+    runner = OfflineRunner(cfg, tmp_path / "bc", writer=False)
+    runner.train()
+    obs = torch.tensor([[0.5, -0.5, 1.0], [-0.3, 0.2, 1.0], [0.0, 0.0, 1.0]])
+    with torch.no_grad():
+        a = runner.algo.actor(obs)
+    assert torch.allclose(a, -obs[:, :2], atol=0.12), a
+    runner.close()
+
+
+def test_offline_resume_continues_bit_for_bit(tmp_path):
+    path = _dataset(tmp_path / "d", episodes=2, length=10)
+    sections = {"run": {"updates": 12, "log_every": 3, "checkpoint_every": 6},
+                "cql": {"hidden": [16], "batch_size": 16, "num_actions": 2, "bc_steps": 4}}
+    straight = OfflineRunner(build_offline(str(path), sections), tmp_path / "a", writer=False)
+    straight.train()
+    half = OfflineRunner(build_offline(str(path), {**sections, "run": {**sections["run"], "updates": 6}}),
+                         tmp_path / "b", writer=False)
+    half.train()
+    from mixline.train.offline import load_offline
+    resumed = OfflineRunner(build_offline(str(path), sections), tmp_path / "b", writer=False)
+    resumed.load_state_dict(load_offline(tmp_path / "b"))
+    resumed.train()
+    for name in ("actor", "critic"):
+        sa, sb = straight.algo.modules()[name].state_dict(), resumed.algo.modules()[name].state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa), name
+    assert [h["loss/bellman"] for h in straight.history] == [h["loss/bellman"] for h in resumed.history]
+
+
+def test_offline_cli_trains_exports_and_refuses_bad_input(tmp_path, capsys):
+    from mixline.cli import main
+    path = _dataset(tmp_path / "d", episodes=2, length=10)
+    run = tmp_path / "run"
+    assert main(["offline", "--dataset", str(path), "--preset", "smoke", "--run-dir", str(run), "--quiet"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["updates"] == 20 and (run / "policy.pt").is_file() and (run / "history.jsonl").is_file()
+    scripted = torch.jit.load(str(run / "policy.pt"))
+    assert scripted(torch.zeros(4, 3)).shape == (4, 2)
+    assert main(["offline", "--run-dir", str(run), "--resume", "--set", "run.updates=25", "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["updates"] == 25
+    assert main(["offline", "--dataset", str(tmp_path / "none"), "--preset", "smoke", "--quiet"]) == 2
+    assert "no dataset" in capsys.readouterr().err
+    assert main(["offline", "--dataset", str(path), "--preset", "smoke", "--set", "cql.batchsize=3"]) == 2
+    assert "batch_size" in capsys.readouterr().err
