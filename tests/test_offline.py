@@ -141,3 +141,17 @@ def test_offline_cli_trains_exports_and_refuses_bad_input(tmp_path, capsys):
     assert "no dataset" in capsys.readouterr().err
     assert main(["offline", "--dataset", str(path), "--preset", "smoke", "--set", "cql.batchsize=3"]) == 2
     assert "batch_size" in capsys.readouterr().err
+
+
+def test_eval_runs_an_offline_policy_on_its_datasets_task(tmp_path, capsys):
+    from mixline.cli import main
+    ds = tmp_path / "ds"
+    assert main(["collect", "--source", "expert", "--episodes", "2", "--num-envs", "2", "--out", str(ds),
+                 "--set", "env.episode_length=12", "--threads", "1", "--quiet"]) == 0
+    run = tmp_path / "cql"
+    assert main(["offline", "--dataset", str(ds), "--preset", "smoke", "--run-dir", str(run), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--episodes", "2", "--num-envs", "2", "--json", "--quiet", "--threads", "1"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["task"] == "coffee/full" and r["policy_kind"] == "offline" and r["episodes"] == 2
+    assert r["episode_length"] == 12 and r["trained_iterations"] == 20 and r["wait_phase"] is None

@@ -73,29 +73,24 @@ def run(args) -> int:
     from mixline.data.collect import ExpertSource, Mixed, StageChain, collect
     from mixline.data.dataset import write_dataset
     from mixline.envs.registry import make_env
-    from mixline.train.actor import PolicyActor, check_policy_fits, wait_schedule
+    from mixline.train.actor import LoadedPolicy
     from mixline.train.config import parse_sets
-    from mixline.train.export import load_policy
 
     t_start = time.perf_counter()
     torch.set_num_threads(1)
     sets = parse_sets(args.sets)
     if set(sets) - {"env"}:
         raise ConfigError("collect --set takes env.KEY=VALUE only")
-    loaded = {stage: load_policy(path) for stage, path in paths.items()}
+    loaded = {stage: LoadedPolicy(path) for stage, path in paths.items()}
     # Success ends an episode as a truncation: the dataset's episodes stop where the task is done,
     # and the success step is a time-out (bootstrapped), not a terminal with no future reward.
     env_kw = {"truncate_on_success": True}
     if loaded:
-        env_kw.update({k: v for k, v in loaded["grasp_lift"][1].env.items() if k not in STAGE_ONLY_KEYS})
+        env_kw.update({k: v for k, v in loaded["grasp_lift"].env.items() if k not in STAGE_ONLY_KEYS})
     env_kw.update(sets.get("env", {}))
     env = make_env("coffee/full", num_envs=args.num_envs, seed=args.seed, num_threads=args.threads, **env_kw)
     try:
-        actors = []
-        for stage in STAGES if loaded else ():
-            policy, cfg, ckpt = loaded[stage]
-            check_policy_fits(env, policy, "coffee/full")
-            actors.append(PolicyActor(env, policy, wait_schedule(env, cfg, ckpt)))
+        actors = [loaded[stage].actor(env) for stage in STAGES] if loaded else []
         if args.source == "expert":
             actor = ExpertSource(CoffeeExpert(env))
         elif args.source == "policies":

@@ -44,19 +44,20 @@ def run(args) -> int:
     import torch
 
     from mixline.envs.registry import make_env
-    from mixline.train.actor import PolicyActor, check_policy_fits, wait_schedule
     from mixline.evaluation import run_episodes, save_success_bank, summarize
+    from mixline.train.actor import LoadedPolicy
     from mixline.train.config import parse_sets
-    from mixline.train.export import export_onnx, export_torchscript, load_policy
+    from mixline.train.export import export_onnx, export_torchscript
 
     t_start = time.perf_counter()
     torch.set_num_threads(1)
-    policy, cfg, ckpt = load_policy(args.checkpoint)
-    task = args.task or cfg.task
+    loaded = LoadedPolicy(args.checkpoint)
+    policy = loaded.policy
+    task = args.task or loaded.task
     sets = parse_sets(args.sets)
     if set(sets) - {"env"}:
         raise ConfigError("eval --set takes env.KEY=VALUE only")
-    env_kw = {**cfg.env, **sets.get("env", {}), "terminate_on_success": True, "truncate_on_success": False,
+    env_kw = {**loaded.env, **sets.get("env", {}), "terminate_on_success": True, "truncate_on_success": False,
               "num_threads": args.threads}
     if args.state_bank:
         env_kw["state_bank"] = args.state_bank
@@ -66,18 +67,18 @@ def run(args) -> int:
         raise ConfigError(f"{task} starts from a state bank: pass --state-bank FILE")
     env = make_env(task, num_envs=args.num_envs, seed=args.seed, **env_kw)
     try:
-        check_policy_fits(env, policy, task)
+        actor = loaded.actor(env, args.wait_rule)
     except ConfigError:
         env.close()
         raise
-    wait = wait_schedule(env, cfg, ckpt, args.wait_rule)
+    wait = actor.wait
     try:
         writer, on_step = video_recorder(args.video, env) if args.video else (None, None)
         try:
             if not args.quiet:
-                print(f"evaluating {ckpt['path']} on {task}: {args.episodes} episodes, {args.num_envs} envs, "
+                print(f"evaluating {loaded.path} on {task}: {args.episodes} episodes, {args.num_envs} envs, "
                       f"seed {args.seed}", file=sys.stderr)
-            ep_run = run_episodes(env, PolicyActor(env, policy, wait), args.episodes,
+            ep_run = run_episodes(env, actor, args.episodes,
                                   record_success_states=bool(args.save_bank), on_step=on_step)
         finally:
             if writer is not None:
@@ -85,15 +86,15 @@ def run(args) -> int:
         summary = summarize(ep_run, task.split("/")[-1])
         if args.save_bank:
             save_success_bank(env, ep_run, args.save_bank, {"source": f"mixline eval {task}",
-                                                            "checkpoint": ckpt["path"], "seed": args.seed,
+                                                            "checkpoint": loaded.path, "seed": args.seed,
                                                             "episodes": ep_run.episodes})
             summary["saved_bank"] = {"path": str(args.save_bank), "rows": len(ep_run.success_states)}
     finally:
         env.close()
-    result = {**summary, "checkpoint": ckpt["path"], "trained_iterations": ckpt["iteration"],
-              "trained_env_steps": ckpt["env_steps"], "seed": args.seed, "num_envs": args.num_envs,
+    result = {**summary, "checkpoint": loaded.path, "policy_kind": "offline" if loaded.offline else "ppo",
+              "trained_iterations": loaded.iteration, "trained_env_steps": loaded.env_steps, "seed": args.seed, "num_envs": args.num_envs,
               "episode_length": env.episode_length, "env_config": {k: v for k, v in env_kw.items() if k != "num_threads"},
-              "wait_rule": wait.hold, "wait_phase": wait.phase_name,
+              "wait_rule": wait.hold if wait else False, "wait_phase": wait.phase_name if wait else None,
               "total_wall_clock_s": round(time.perf_counter() - t_start, 2)}
     if args.export:
         out = Path(args.export)

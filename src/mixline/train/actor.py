@@ -34,8 +34,52 @@ def wait_schedule(env, cfg, ckpt: dict, rule: str = "auto") -> WaitSchedule:
                         env.device)
 
 
+def policy_dims(policy) -> tuple[int, int]:
+    """(obs_dim, action_dim) of a PPO DeterministicPolicy (wrapping its model) or an offline actor."""
+    m = policy if hasattr(policy, "obs_dim") else policy.model
+    return m.obs_dim, m.action_dim
+
+
 def check_policy_fits(env, policy, name: str) -> None:
     from mixline.config import ConfigError
-    if env.obs_dim != policy.model.obs_dim or env.action_dim != policy.model.action_dim:
-        raise ConfigError(f"checkpoint policy maps {policy.model.obs_dim} -> {policy.model.action_dim}, "
+    obs_dim, action_dim = policy_dims(policy)
+    if (env.obs_dim, env.action_dim) != (obs_dim, action_dim):
+        raise ConfigError(f"checkpoint policy maps {obs_dim} -> {action_dim}, "
                           f"{name} has obs {env.obs_dim}, actions {env.action_dim}")
+
+
+class LoadedPolicy:
+    """A trained policy of either kind with what evaluation needs: the task and env config it was
+    trained for, how to build its wait schedule on an env, and provenance."""
+
+    def __init__(self, path):
+        from pathlib import Path
+
+        from mixline.train import checkpoint
+        p = Path(path)
+        raw = checkpoint.load_raw(p / "checkpoints" / "latest.pt" if p.is_dir() else p)
+        self.offline = raw.get("format", "").startswith("mixline-offline")
+        if self.offline:
+            import json
+
+            from mixline.train.offline import load_offline_policy
+            self.policy, self.cfg, self.ckpt = load_offline_policy(path)
+            meta = json.loads(self.ckpt["dataset_meta"])
+            self.task, self.env = meta.get("task", "coffee/full"), dict(meta.get("env_config", {}))
+            self.iteration, self.env_steps = int(self.ckpt["algo"]["steps"]), 0
+        else:
+            from mixline.train.export import load_policy
+            self.policy, self.cfg, self.ckpt = load_policy(path)
+            self.task, self.env = self.cfg.task, dict(self.cfg.env)
+            self.iteration, self.env_steps = self.ckpt["iteration"], self.ckpt["env_steps"]
+        self.path = self.ckpt["path"]
+
+    def wait(self, env, rule: str = "auto") -> WaitSchedule | None:
+        """PPO policies: their wait schedule (see `wait_schedule`); offline policies have none."""
+        if self.offline:
+            return None if rule == "auto" else wait_schedule(env, None, None, rule)
+        return wait_schedule(env, self.cfg, self.ckpt, rule)
+
+    def actor(self, env, rule: str = "auto") -> PolicyActor:
+        check_policy_fits(env, self.policy, env.name or self.task)
+        return PolicyActor(env, self.policy, self.wait(env, rule))

@@ -41,8 +41,8 @@ def load_policy(path) -> tuple[DeterministicPolicy, TrainConfig, dict]:
 
 def _example(policy: nn.Module) -> torch.Tensor:
     """One zero observation for tracing: PPO policies wrap their model, offline actors are one."""
-    obs_dim = policy.obs_dim if hasattr(policy, "obs_dim") else policy.model.obs_dim
-    return torch.zeros(1, obs_dim)
+    from mixline.train.actor import policy_dims
+    return torch.zeros(1, policy_dims(policy)[0])
 
 
 def export_torchscript(policy: nn.Module, path) -> Path:
