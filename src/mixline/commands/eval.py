@@ -84,11 +84,14 @@ def run(args) -> int:
             if writer is not None:
                 writer.close()
         summary = summarize(ep_run, task.split("/")[-1])
-        if args.save_bank:
+        if args.save_bank and ep_run.success_states:
             save_success_bank(env, ep_run, args.save_bank, {"source": f"mixline eval {task}",
                                                             "checkpoint": loaded.path, "seed": args.seed,
                                                             "episodes": ep_run.episodes})
             summary["saved_bank"] = {"path": str(args.save_bank), "rows": len(ep_run.success_states)}
+        elif args.save_bank:  # the result still counts; there is just nothing to save
+            print(f"mixline eval: no successful episodes: no state bank written to {args.save_bank}", file=sys.stderr)
+            summary["saved_bank"] = {"path": None, "rows": 0}
     finally:
         env.close()
     result = {**summary, "checkpoint": loaded.path, "policy_kind": "offline" if loaded.offline else "ppo",

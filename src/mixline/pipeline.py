@@ -1,0 +1,208 @@
+"""The Mixline recipe end to end (`mixline run`): stage 1 (PPO with wait training) → its success
+states → stage 2 → its success states → stage 3 → collect the whole-task dataset with the chained
+stage policies → CQL (and BC) offline → evaluate on coffee/full → report.
+
+Every step writes its result to `<out>/steps/<name>.json` when it completes; a step whose result
+exists is skipped, so an interrupted run resumes at the step it was in (a training step that was
+cut off continues from its last checkpoint with --resume). The steps call the same commands a user
+would (`mixline train/eval/collect/offline`), with the arguments of a run preset
+(configs/run/<preset>.yaml).
+
+When a stage policy yields fewer success states than `min_bank_rows` for the next stage's start
+bank, the bank is built by the scripted expert instead and the report says so: a later stage can
+still be trained and measured, but the chain is then not Mixline's as a whole.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from mixline.config import ConfigError, apply_overrides
+from mixline.data.atomic import atomic_write_text
+
+RUN_PRESETS = Path(__file__).resolve().parents[2] / "configs" / "run"
+STAGES = ("grasp_lift", "insert", "stir")
+
+
+@dataclass(frozen=True)
+class RunRecipe:
+    train_preset: str = "cpu"  # configs/train preset for the stages and the PPO-on-full baseline
+    train_sets: dict = field(default_factory=dict)  # per stage: extra --set items
+    bank_episodes: int = 256  # evaluation episodes whose success states form the next stage's bank
+    min_bank_rows: int = 16
+    collect_episodes: int = 256
+    collect_source: str = "policies"  # policies | mixed
+    expert_fraction: float = 0.5
+    num_envs: int = 64
+    offline_preset: str = "cpu"
+    offline_sets: tuple = ()
+    eval_episodes: int = 256
+    eval_seed: int = 1000
+    eval_episode_length: int = 0  # whole-task episode length for collect and evaluations (0 = the task's)
+    baseline: bool = True  # (d) PPO on coffee/full from scratch with the stages' env-step budget
+    video: bool = True
+    seed: int = 0
+
+    @classmethod
+    def load(cls, preset: str) -> RunRecipe:
+        path = Path(preset) if preset.endswith((".yaml", ".yml")) else RUN_PRESETS / f"{preset}.yaml"
+        if not path.is_file():
+            known = sorted(p.stem for p in RUN_PRESETS.glob("*.yaml"))
+            raise ConfigError(f"unknown run preset '{preset}' (no file {path}; known: {known})")
+        data = yaml.safe_load(path.read_text()) or {}
+        if "offline_sets" in data:
+            data["offline_sets"] = tuple(data["offline_sets"])
+        return apply_overrides(cls(), data, where="run preset")
+
+
+def _cli(argv: list[str]) -> dict:
+    """Run `mixline ARGV`, returning the JSON it printed (its last JSON document)."""
+    from mixline.cli import main
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(argv)
+    if rc != 0:
+        raise RuntimeError(f"step failed (exit {rc}): mixline {' '.join(argv)}")
+    text = buf.getvalue().strip()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return json.loads(text.splitlines()[-1])
+
+
+class Pipeline:
+    def __init__(self, recipe: RunRecipe, out, log=print):
+        self.r, self.out, self.log = recipe, Path(out), log
+        self.steps_dir = self.out / "steps"
+        self.results: dict[str, dict] = {}
+
+    # -- step bookkeeping -------------------------------------------------------------------
+    def step(self, name: str, fn) -> dict:
+        path = self.steps_dir / f"{name}.json"
+        if path.is_file():
+            self.results[name] = json.loads(path.read_text())
+            self.log(f"[{name}] done earlier (cached)")
+            return self.results[name]
+        self.log(f"[{name}] ...")
+        t0 = time.perf_counter()
+        res = fn()
+        res["step_wall_s"] = round(time.perf_counter() - t0, 1)
+        atomic_write_text(path, json.dumps(res, indent=1, default=str))
+        self.results[name] = res
+        self.log(f"[{name}] finished in {res['step_wall_s']:.0f} s")
+        return res
+
+    def _train(self, task: str, run_dir: Path, extra: list[str]) -> dict:
+        if (run_dir / "checkpoints" / "latest.pt").exists():  # cut off earlier: continue it
+            return _cli(["train", "--run-dir", str(run_dir), "--resume", "--quiet"])
+        sets = [x for kv in self.r.train_sets.get(task.split("/")[-1], []) for x in ("--set", kv)]
+        return _cli(["train", "--task", task, "--preset", self.r.train_preset, "--run-dir", str(run_dir),
+                     "--quiet", "--set", f"run.seed={self.r.seed}", *sets, *extra])
+
+    def _bank(self, stage: str, policy_dir: Path, bank: Path) -> dict:
+        from mixline.control.expert import build_bank
+        res = _cli(["eval", str(policy_dir), "--episodes", str(self.r.bank_episodes), "--num-envs",
+                    str(self.r.num_envs), "--seed", str(self.r.seed + 500), "--save-bank", str(bank), "--json",
+                    "--quiet"] + (["--state-bank", str(self._banks.get(stage))] if stage in self._banks else []))
+        rows = res.get("saved_bank", {}).get("rows", 0)
+        out = {"stage": stage, "policy_success_rate": res["success_rate"], "policy_rows": rows, "source": "policy"}
+        if rows < self.r.min_bank_rows:
+            self.log(f"[bank after {stage}] the policy gave {rows} success states (< {self.r.min_bank_rows}): "
+                     "building the bank with the scripted expert")
+            build_bank(stage, bank, self.r.bank_episodes, self.r.num_envs, self.r.seed + 700)
+            out["source"] = "expert (fallback)"
+        out["path"] = str(bank)
+        return out
+
+    # -- the recipe -------------------------------------------------------------------------
+    def run(self) -> dict:
+        r, out = self.r, self.out
+        self._banks: dict[str, Path] = {}
+        train_dirs = {s: out / "train" / s for s in STAGES}
+        for k, stage in enumerate(STAGES):
+            extra = ["--set", f"env.state_bank={self._banks[stage]}"] if stage in self._banks else []
+            self.step(f"{k + 1}_train_{stage}", lambda s=stage, e=extra: self._train(f"coffee/{s}", train_dirs[s], e))
+            if k + 1 < len(STAGES):
+                nxt = STAGES[k + 1]
+                bank = out / "banks" / f"{nxt}_start.npz"
+                res = self.step(f"{k + 1}_bank_for_{nxt}", lambda s=stage, b=bank: self._bank(s, train_dirs[s], b))
+                self._banks[nxt] = Path(res["path"])
+        dataset = out / "dataset"
+        pols = [x for s in STAGES for x in ("--policy", f"{s}={train_dirs[s]}")]
+        self.step("4_collect", lambda: _cli(
+            ["collect", "--source", r.collect_source, *pols, "--expert-fraction", str(r.expert_fraction),
+             "--episodes", str(r.collect_episodes), "--num-envs", str(r.num_envs), "--seed", str(r.seed + 1),
+             "--out", str(dataset), "--overwrite", "--json", "--quiet", *self._full_len()]))
+        for algo in ("cql", "bc"):
+            run_dir = out / "offline" / algo
+            sets = [x for kv in r.offline_sets for x in ("--set", kv)]
+            argv = (["offline", "--run-dir", str(run_dir), "--resume", "--quiet"]
+                    if (run_dir / "checkpoints" / "latest.pt").exists() else
+                    ["offline", "--dataset", str(dataset), "--algo", algo, "--preset", r.offline_preset,
+                     "--run-dir", str(run_dir), "--quiet", "--set", f"run.seed={r.seed}", *sets])
+            self.step(f"5_offline_{algo}", lambda a=argv: _cli(a))
+        if r.baseline:
+            budget = sum(self.results[f"{k + 1}_train_{s}"]["env_steps"] for k, s in enumerate(STAGES))
+            from mixline.train.config import make_config
+            full = make_config("coffee/full", r.train_preset)
+            iters = max(1, math.ceil(budget / (full.run.num_envs * full.ppo.horizon)))
+            self.step("6_train_ppo_full", lambda: {**self._train(
+                "coffee/full", out / "train" / "full_ppo", ["--set", f"run.max_iterations={iters}"]),
+                "env_step_budget": budget})
+        evals = {"cql": out / "offline" / "cql", "bc": out / "offline" / "bc"}
+        if r.baseline:
+            evals["ppo_full"] = out / "train" / "full_ppo"
+        for name, path in evals.items():
+            self.step(f"7_eval_{name}", lambda p=path: _cli(
+                ["eval", str(p), "--task", "coffee/full", "--episodes", str(r.eval_episodes), "--num-envs",
+                 str(r.num_envs), "--seed", str(r.eval_seed), "--json", "--quiet", *self._full_len()]))
+        self.step("7_eval_chain", lambda: self._eval_chain(train_dirs))
+        if r.video:
+            self.step("8_video", self._video)
+        from mixline.report.run_report import write_report
+        report = write_report(self)
+        return {"out": str(out), "report": str(report), "steps": sorted(self.results)}
+
+    def _eval_chain(self, train_dirs: dict) -> dict:
+        """(c) the stage policies chained with oracle switching on coffee/full."""
+        import torch
+
+        from mixline.commands.collect import STAGE_ONLY_KEYS
+        from mixline.data.collect import StageChain
+        from mixline.envs.registry import make_env
+        from mixline.evaluation import run_episodes, summarize
+        from mixline.train.actor import LoadedPolicy
+        torch.set_num_threads(1)
+        loaded = {s: LoadedPolicy(train_dirs[s]) for s in STAGES}
+        env_kw = {k: v for k, v in loaded["grasp_lift"].env.items() if k not in STAGE_ONLY_KEYS}
+        if self.r.eval_episode_length:
+            env_kw["episode_length"] = self.r.eval_episode_length
+        env = make_env("coffee/full", num_envs=self.r.num_envs, seed=self.r.eval_seed, terminate_on_success=True,
+                       **env_kw)
+        try:
+            chain = StageChain(env, [loaded[s].actor(env) for s in STAGES])
+            res = summarize(run_episodes(env, chain, self.r.eval_episodes), "full")
+        finally:
+            env.close()
+        return {**res, "seed": self.r.eval_seed, "policies": {s: str(p) for s, p in train_dirs.items()}}
+
+    def _full_len(self) -> list[str]:
+        n = self.r.eval_episode_length
+        return ["--set", f"env.episode_length={n}"] if n else []
+
+    def _video(self) -> dict:
+        path = self.out / "whole_task_cql.mp4"
+        try:
+            _cli(["eval", str(self.out / "offline" / "cql"), "--task", "coffee/full", "--episodes", "1",
+                  "--num-envs", "1", "--seed", str(self.r.eval_seed), "--video", str(path), "--json", "--quiet",
+                  *self._full_len()])
+        except Exception as e:  # no offscreen GL on this machine: the report says so
+            return {"video": None, "error": f"{type(e).__name__}: {e}"}
+        return {"video": str(path)}

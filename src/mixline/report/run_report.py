@@ -1,0 +1,87 @@
+"""The report of a `mixline run`: report.md with the success table of the four whole-task
+approaches, learning curves per stage, CQL losses and α′, and the video."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from mixline.data.atomic import atomic_path, atomic_write_text
+from mixline.report.curves import plot_runs, read_history
+
+OFFLINE_SERIES = (("loss/bellman", "Bellman loss"), ("cql/gap", "CQL gap"), ("cql/alpha_prime", "α′"),
+                  ("loss/actor", "actor loss"))
+
+
+def plot_offline(run_dir, out) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    h = read_history(run_dir)
+    fig, axes = plt.subplots(1, len(OFFLINE_SERIES), figsize=(14, 3.2))
+    for ax, (key, name) in zip(axes, OFFLINE_SERIES):
+        pts = [(r["update"], r[key]) for r in h if key in r]
+        if pts:
+            ax.plot(*zip(*pts), lw=1.2)
+        ax.set(title=name, xlabel="update")
+    fig.tight_layout()
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+    return out
+
+
+def _row(name: str, what: str, r: dict | None) -> str:
+    if not r:
+        return f"| {name} | {what} | not run | | | |"
+    lo, hi = r["success_ci95"]
+    stages = ", ".join(f"{k} {100 * v:.1f}%" for k, v in r["stage_success"].items())
+    return (f"| {name} | {what} | {r['successes']}/{r['episodes']} = {100 * r['success_rate']:.1f}% "
+            f"({100 * lo:.1f}–{100 * hi:.1f}%) | {stages} | {r['mean_episode_length']:.0f} | {r['mean_return']:.1f} |")
+
+
+def write_report(pipe) -> Path:
+    out, res, r = pipe.out, pipe.results, pipe.r
+    stage_dirs = {s: out / "train" / s for s in ("grasp_lift", "insert", "stir")}
+    plots = {}
+    for s, d in stage_dirs.items():
+        if (d / "history.jsonl").is_file():
+            plots[s] = plot_runs({s: d}, out / f"curves_{s}.png", title=f"coffee/{s} (PPO, {r.train_preset})")
+    if (out / "train" / "full_ppo" / "history.jsonl").is_file():
+        plots["full_ppo"] = plot_runs({"PPO on coffee/full": out / "train" / "full_ppo"}, out / "curves_full_ppo.png")
+    if (out / "offline" / "cql" / "history.jsonl").is_file():
+        plots["cql"] = plot_offline(out / "offline" / "cql", out / "cql_losses.png")
+    lines = [f"# Mixline run: {out}", "",
+             f"Recipe: {json.dumps({k: v for k, v in vars(r).items()}, default=str)}", "",
+             "## Stages (PPO)", "", "| stage | iterations | env steps | wall-clock (s) | stop | start bank |",
+             "|---|---|---|---|---|---|"]
+    for k, s in enumerate(stage_dirs):
+        t = res.get(f"{k + 1}_train_{s}", {})
+        bank = res.get(f"{k}_bank_for_{s}", {}) if k else {}
+        src = f"{bank.get('source')} ({bank.get('policy_rows')} rows from the policy)" if bank else "home pose"
+        lines.append(f"| {s} | {t.get('iterations')} | {t.get('env_steps')} | {t.get('wall_clock_s')} | "
+                     f"{t.get('stop')} | {src} |")
+    fallbacks = [b for k, b in res.items() if "_bank_for_" in k and b.get("source") != "policy"]
+    if fallbacks:
+        lines += ["", f"**{len(fallbacks)} start bank(s) came from the scripted expert** because the previous "
+                  "stage's policy gave too few success states: the later stages were trained, but the chain "
+                  "(c) and the dataset do not come from working stage policies."]
+    c = res.get("4_collect", {})
+    lines += ["", "## Dataset", "", f"{c.get('episodes')} episodes, {c.get('transitions')} transitions from "
+              f"`{r.collect_source}`; success {100 * c.get('success_rate', 0):.1f}%, stage reached "
+              f"{c.get('stage_reached_counts')}; `{c.get('dataset')}`", "",
+              f"## Whole task (coffee/full, {r.eval_episodes} episodes, seed {r.eval_seed})", "",
+              "| | policy | success (95% CI) | stage success | mean length | mean return |", "|---|---|---|---|---|---|",
+              _row("(a)", "CQL on the collected dataset", res.get("7_eval_cql")),
+              _row("(b)", "BC on the same data", res.get("7_eval_bc")),
+              _row("(c)", "stage policies chained, oracle switching", res.get("7_eval_chain")),
+              _row("(d)", f"PPO on coffee/full from scratch ({res.get('6_train_ppo_full', {}).get('env_steps')} env "
+                   f"steps; budget {res.get('6_train_ppo_full', {}).get('env_step_budget')})", res.get("7_eval_ppo_full")),
+              "", "## Plots", ""]
+    lines += [f"![{k}]({Path(p).name})" for k, p in plots.items()]
+    v = res.get("8_video", {})
+    lines += ["", f"Video of the CQL policy: `{Path(v['video']).name}`" if v.get("video") else
+              f"Video: not rendered ({v.get('error', 'disabled')})"]
+    path = out / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
