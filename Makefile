@@ -15,8 +15,11 @@ $(BIN)/.installed: pyproject.toml
 
 install: $(BIN)/.installed
 
+# The Mixline pipeline on the CPU default (hours; run it again to resume: every step is cached).
+# PRESET=smoke runs the same recipe in a few minutes.
+PRESET ?= cpu
 run: install
-	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/mixline play --random --out runs/play/random.mp4
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/mixline run --preset $(PRESET) --out runs/mixline-$(PRESET)
 
 test: install
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -m pytest -q
