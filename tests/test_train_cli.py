@@ -165,3 +165,22 @@ def test_eval_wait_rule_as_trained_or_forced(smoke_run, capsys):
     assert main(args + ["--wait-rule", "off"]) == 0
     forced = json.loads(capsys.readouterr().out)
     assert (forced["wait_rule"], forced["wait_phase"]) == (False, "all")  # every arm acts, no hold rule
+
+
+def test_torchrun_two_cpu_ranks_keep_identical_models(tmp_path):
+    """2 ranks with gloo: gradients averaged, parameters broadcast, checked equal on every rank."""
+    import subprocess
+    import sys
+    run_dir = tmp_path / "ddp"
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           "-m", "mixline", "train", "--preset", "smoke", "--run-dir", str(run_dir), "--quiet",
+                           "--set", "run.num_envs=2", "--set", "run.max_iterations=3", "--set", "ppo.horizon=4"],
+                          capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summaries = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
+    assert len(summaries) == 1  # rank 0 reports; the other rank stays quiet
+    s = summaries[0]
+    assert s["world_size"] == 2 and s["ranks_in_sync"] is True
+    assert s["env_steps"] == 3 * 4 * 2 * 2  # iterations x horizon x envs x ranks
+    hist = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
+    assert [h["iteration"] for h in hist] == [1, 2, 3]  # one writer

@@ -26,10 +26,20 @@ class RunningNorm(nn.Module):
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
         x = x.reshape(-1, self.mean.shape[0]).to(torch.float64)
-        n = x.shape[0]
-        if n == 0:
-            return
-        b_mean, b_var = x.mean(0), x.var(0, unbiased=False)
+        from mixline import distributed
+        if distributed.enabled():  # the batch is every rank's: sum count, Σx, Σx² over ranks
+            s = distributed.sum_tensor(torch.cat([torch.tensor([float(x.shape[0])], dtype=x.dtype),
+                                                  x.sum(0), (x * x).sum(0)]))
+            n, d = int(s[0].item()), x.shape[1]
+            if n == 0:
+                return
+            b_mean = s[1:1 + d] / n
+            b_var = (s[1 + d:] / n - b_mean**2).clamp_min(0)
+        else:
+            n = x.shape[0]
+            if n == 0:
+                return
+            b_mean, b_var = x.mean(0), x.var(0, unbiased=False)
         total = self.count + n
         delta = b_mean - self.mean
         self.mean += delta * n / total

@@ -19,6 +19,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from mixline import distributed
 from mixline.algos.networks import ActorCritic, gaussian_entropy, gaussian_kl, gaussian_log_prob
 from mixline.algos.storage import RolloutStorage, gae
 from mixline.config import ConfigError, require
@@ -142,6 +143,8 @@ class PPO:
         log_prob = gaussian_log_prob(mb["actions"], mu, log_std, mask, model.credit)  # (B, K)
         with torch.no_grad():
             kl = gaussian_kl(mb["mu"], self._old_log_std.expand_as(mu), mu, log_std, mask).mean()
+            if distributed.enabled():  # every rank adapts the learning rate identically
+                kl = distributed.mean_scalar(kl).to(mu.dtype)
         if cfg.lr_schedule == "adaptive":
             self.lr = adapt_lr(self.lr, float(kl), cfg)
             for g in self.optimizer.param_groups:
@@ -162,6 +165,7 @@ class PPO:
         loss = surrogate + cfg.value_coef * v_loss - cfg.entropy_coef * entropy + cfg.bounds_coef * bounds
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        distributed.average_gradients(model.parameters())
         grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
         skipped = not (torch.isfinite(loss) and torch.isfinite(grad_norm))
         if skipped:  # NaN never reaches the weights (nor Adam's moments): drop this minibatch's step

@@ -45,10 +45,15 @@ def _default_run_dir(cfg) -> Path:
 def run(args) -> int:
     import torch
 
+    from mixline import distributed
     from mixline.train import checkpoint
     from mixline.train.config import TrainConfig, make_config, parse_sets
     from mixline.train.export import DeterministicPolicy, export_onnx, export_torchscript
     from mixline.train.runner import OnPolicyRunner
+
+    distributed.init_from_env()  # torchrun: one env batch per rank (CPU: gloo)
+    if not distributed.is_main():
+        args.quiet = True
 
     def log(msg: str) -> None:
         if not args.quiet:
@@ -91,6 +96,8 @@ def run(args) -> int:
     runner = OnPolicyRunner(cfg, run_dir, log=log)
     if ckpt is not None:
         runner.load_state_dict(ckpt)
+        if distributed.rank() > 0:  # the checkpoint holds rank 0's envs: the others start new episodes
+            runner.obs = runner.env.reset(seed=cfg.run.seed + distributed.rank() + 1000 * runner.iteration)
         log(f"resumed {run_dir} at iteration {runner.iteration} ({runner.env_steps} env steps)")
     bar = None
     if not args.quiet:
@@ -108,10 +115,13 @@ def run(args) -> int:
 
     try:
         reason = runner.train(progress)
+        in_sync = runner.ranks_in_sync()
     finally:
         if bar is not None:
             bar.close()
         runner.close()
+    if not distributed.is_main():
+        return 0 if reason != "interrupted" else 130
     checkpoint.save_policy(run_dir / "policy_checkpoint.pt", runner.state_dict())
     policy = DeterministicPolicy(runner.model.cpu()).eval()
     torch.set_num_threads(1)
@@ -122,6 +132,7 @@ def run(args) -> int:
                "rolling_success": runner.history[-1]["rollout/success_rolling"] if runner.history else 0.0,
                "wait_phase": runner.wait.phase_name, "policy": str(run_dir / "policy.pt"),
                "policy_checkpoint": str(run_dir / "policy_checkpoint.pt"),
-               "onnx": str(onnx) if onnx else None}
+               "onnx": str(onnx) if onnx else None, "world_size": distributed.world_size(),
+               "ranks_in_sync": in_sync}
     print(json.dumps(summary))
     return 0 if reason != "interrupted" else 130

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from mixline import distributed
 from mixline.algos.networks import gaussian_log_prob
 from mixline.algos.ppo import PPO
 from mixline.algos.storage import RolloutStorage
@@ -27,10 +28,11 @@ from mixline.train.config import TrainConfig
 
 
 def make_train_env(cfg: TrainConfig, num_envs: int | None = None, seed: int | None = None):
+    """The training env; under torch.distributed each rank's batch is seeded with seed + rank."""
     from mixline.envs.registry import make_env
     env_kw = {**cfg.env, "group_rewards": True} if cfg.ppo.credit == "per_arm" else cfg.env
     return make_env(cfg.task, num_envs=num_envs or cfg.run.num_envs,
-                    seed=cfg.run.seed if seed is None else seed, **env_kw)
+                    seed=cfg.run.seed + distributed.rank() if seed is None else seed, **env_kw)
 
 
 class OnPolicyRunner:
@@ -43,8 +45,9 @@ class OnPolicyRunner:
         self.env = env = env if env is not None else make_train_env(cfg)
         self.device = env.device
         self.model = cfg.ppo.build_model(env.obs_dim, env.action_dim, groups=env.task.action_groups).to(self.device)
+        distributed.broadcast_module(self.model)  # every rank starts from rank 0's parameters
         self.ppo = PPO(self.model, cfg.ppo)
-        self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed + 1)
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed + 1 + 7919 * distributed.rank())
         task = env.task
         self.wait = WaitSchedule(cfg.wait, task.action_groups, env.action_dim, task.passive_actions(), self.device)
         self.storage = RolloutStorage(cfg.ppo.horizon, env.num_envs, env.obs_dim, env.action_dim, self.device,
@@ -91,9 +94,12 @@ class OnPolicyRunner:
         self.history = list(d["history"])
         self.iteration, self.env_steps, self.elapsed_s = d["iteration"], d["env_steps"], d["elapsed_s"]
 
-    def save(self, name: str = "latest") -> Path:
-        path = checkpoint.save(self.run_dir / "checkpoints" / f"{name}.pt", self.state_dict())
-        return path
+    def save(self, name: str = "latest") -> Path | None:
+        """Rank 0 writes; under torch.distributed the others' env states are not saved (a resumed
+        distributed run restarts their episodes: it is not bit-exact)."""
+        if not distributed.is_main():
+            return None
+        return checkpoint.save(self.run_dir / "checkpoints" / f"{name}.pt", self.state_dict())
 
     # -- rollout ----------------------------------------------------------------------------
     @torch.no_grad()
@@ -175,7 +181,7 @@ class OnPolicyRunner:
         self.model.obs_norm.update(self.storage.obs)  # the next rollout and update see the new statistics
         t2 = time.perf_counter()
         self.iteration += 1
-        self.env_steps += self.storage.horizon * self.env.num_envs
+        self.env_steps += self.storage.horizon * self.env.num_envs * distributed.world_size()
         self.elapsed_s += t2 - t0
         ep = ro["episodes"]
         record = {"iteration": self.iteration, "env_steps": self.env_steps, "elapsed_s": round(self.elapsed_s, 3),
@@ -204,7 +210,11 @@ class OnPolicyRunner:
         record.update({"perf/env_steps_per_s": self.storage.horizon * self.env.num_envs / total,
                        "perf/sim_fraction": ro["sim_s"] / total, "perf/learn_fraction": (t2 - t1) / total,
                        "perf/iteration_s": total})
-        if self.wait.advance(self.iteration - 1):
+        advanced = self.wait.advance(self.iteration - 1)
+        if distributed.enabled():  # rank 0's schedule decides for all
+            self.wait.load_state_dict(distributed.broadcast_object(self.wait.state_dict()))
+            advanced = distributed.broadcast_object(advanced)
+        if advanced:
             self.log(f"iteration {self.iteration}: wait phase -> {self.wait.phase_name}")
         self.history.append(record)
         return record
@@ -235,10 +245,12 @@ class OnPolicyRunner:
         """Iterate until a stop condition; checkpoints every run.checkpoint_every iterations and at
         the end. SIGINT/SIGTERM finish the current iteration, save and stop ("interrupted"); a
         second SIGINT stops at once (the last periodic checkpoint stands). Returns the stop reason."""
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(self.run_dir / "config.json", json.dumps(self.cfg.to_dict(), indent=1))
-        # history.jsonl mirrors the checkpoint (a resumed run drops what came after it)
-        atomic_write_text(self.run_dir / "history.jsonl", "".join(json.dumps(r) + "\n" for r in self.history))
+        main = distributed.is_main()  # only rank 0 writes logs and checkpoints
+        if main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(self.run_dir / "config.json", json.dumps(self.cfg.to_dict(), indent=1))
+            # history.jsonl mirrors the checkpoint (a resumed run drops what came after it)
+            atomic_write_text(self.run_dir / "history.jsonl", "".join(json.dumps(r) + "\n" for r in self.history))
         stop = {"signal": None}
 
         def on_signal(signum, frame):
@@ -250,18 +262,20 @@ class OnPolicyRunner:
         handlers = {}
         if threading.current_thread() is threading.main_thread():
             handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        reason = self.done_reason()
+        reason = distributed.broadcast_object(self.done_reason())
         try:
             while reason is None:
                 rec = self.train_iteration()
-                self._tb(rec)
-                with open(self.run_dir / "history.jsonl", "a") as f:
-                    f.write(json.dumps(rec) + "\n")
+                if main:
+                    self._tb(rec)
+                    with open(self.run_dir / "history.jsonl", "a") as f:
+                        f.write(json.dumps(rec) + "\n")
                 if progress is not None:
                     progress(rec)
                 if self.iteration % self.cfg.run.checkpoint_every == 0:
                     self.save()
-                reason = "interrupted" if stop["signal"] is not None else self.done_reason()
+                interrupted = distributed.any_rank(stop["signal"] is not None)
+                reason = "interrupted" if interrupted else distributed.broadcast_object(self.done_reason())
         except KeyboardInterrupt:
             # mid-iteration state cannot be resumed exactly: the last periodic checkpoint stands
             return "interrupted"
@@ -272,6 +286,16 @@ class OnPolicyRunner:
                 self.writer.flush()
         self.save()
         return reason
+
+    def ranks_in_sync(self) -> bool:
+        """Whether every rank holds the same parameters (always True in one process)."""
+        if not distributed.enabled():
+            return True
+        flat = torch.cat([p.detach().reshape(-1).double() for p in self.model.parameters()])
+        lo, hi = flat.clone(), flat.clone()
+        torch.distributed.all_reduce(lo, op=torch.distributed.ReduceOp.MIN)
+        torch.distributed.all_reduce(hi, op=torch.distributed.ReduceOp.MAX)
+        return bool(torch.equal(lo, hi))
 
     def close(self) -> None:
         if self.writer is not None:
