@@ -19,7 +19,21 @@ def _make_coffee(stage: str):
     return factory
 
 
-def _backend(model, num_envs: int, substeps: int, num_threads: int, device: str):
+def _make_locomotion(robot: str):
+    def factory(num_envs: int, seed: int, device: str, overrides: dict):
+        from mixline.envs.batched import BatchedEnv
+        from mixline.tasks.locomotion import ROBOT_DEFAULTS, LocomotionConfig, LocomotionTask, build_model
+        from mixline.tasks.locomotion.task import EXTRA_FIELDS
+
+        cfg = apply_overrides(LocomotionConfig(), {"robot": robot, **ROBOT_DEFAULTS[robot], **overrides},
+                              where="env config")
+        backend = _backend(build_model(robot), num_envs, cfg.frame_skip, cfg.num_threads, device,
+                           extra=EXTRA_FIELDS[robot], post_step="rne")
+        return BatchedEnv(LocomotionTask(cfg, backend), backend, seed=seed, name=f"locomotion/{robot}")
+    return factory
+
+
+def _backend(model, num_envs: int, substeps: int, num_threads: int, device: str, **backend_kw):
     import torch
 
     if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs <= 0:
@@ -29,10 +43,11 @@ def _backend(model, num_envs: int, substeps: int, num_threads: int, device: str)
         raise ConfigError(f"device '{device}': only the CPU backend is available in this build "
                           "(the MuJoCo Warp GPU backend is not implemented yet)")
     from mixline.sim.cpu import CpuBackend
-    return CpuBackend(model, num_envs, substeps, num_threads or None)
+    return CpuBackend(model, num_envs, substeps, num_threads or None, **backend_kw)
 
 
 REGISTRY = {f"coffee/{s}": _make_coffee(s) for s in ("grasp_lift", "insert", "stir", "full")}
+REGISTRY.update({f"locomotion/{r}": _make_locomotion(r) for r in ("ant", "humanoid")})
 
 
 def make_env(name: str, num_envs: int, seed: int = 0, device: str = "cpu", **overrides):

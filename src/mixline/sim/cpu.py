@@ -64,7 +64,15 @@ class CpuBackend:
 
     device = torch.device("cpu")
 
-    def __init__(self, model: mujoco.MjModel, num_envs: int, substeps: int, num_threads: int | None = None):
+    def __init__(self, model: mujoco.MjModel, num_envs: int, substeps: int, num_threads: int | None = None,
+                 extra: tuple[str, ...] = (), post_step: str = "kinematics"):
+        """`extra`: further MjData arrays to expose as (N, ...) buffers (e.g. "cfrc_ext", "cinert").
+        `post_step` after the substeps: "kinematics" (mj_kinematics: site poses match the returned
+        qpos) or "rne" (mj_rnePostConstraint: contact/COM forces, positions as mj_step left them,
+        which is what Gymnasium's MuJoCo envs do)."""
+        if post_step not in ("kinematics", "rne"):
+            raise ValueError(f"post_step must be 'kinematics' or 'rne', got {post_step!r}")
+        self._post = mujoco.mj_kinematics if post_step == "kinematics" else mujoco.mj_rnePostConstraint
         if num_envs <= 0:
             raise ValueError(f"num_envs must be positive, got {num_envs}")
         if substeps <= 0:
@@ -85,11 +93,18 @@ class CpuBackend:
             "sensordata": np.zeros((num_envs, m.nsensordata)),
             "time": np.zeros(num_envs),  # a world MuJoCo reset after diverging jumps back to 0
         }
+        probe = mujoco.MjData(model)
+        for name in extra:
+            if not hasattr(probe, name) or name in self._np:
+                raise ValueError(f"unknown or duplicate MjData field {name!r} for the backend")
+            self._np[name] = np.zeros((num_envs, *np.shape(getattr(probe, name))))
+        self._extra = tuple(extra)
         for name, arr in self._np.items():
             setattr(self, name, torch.from_numpy(arr))
         self._pool = WorldPool(num_envs, self.num_threads)
         # Per-world views of the MjData arrays, fetched once (attribute access costs per call).
         self._views = [(d, d.ctrl, d.qpos, d.qvel, d.site_xpos, d.site_xmat, d.sensordata) for d in self.datas]
+        self._extra_views = [tuple(getattr(d, f) for f in self._extra) for d in self.datas]
         for d in self.datas:
             mujoco.mj_forward(m, d)
         self._gather(range(num_envs))
@@ -106,16 +121,21 @@ class CpuBackend:
             sm[i] = dsm
             sd[i] = dsd
             t[i] = d.time
+        if self._extra:
+            bufs = [b[f] for f in self._extra]
+            for i in ids:
+                for buf, src in zip(bufs, self._extra_views[i]):
+                    buf[i] = src
 
     def _step_block(self, ids) -> None:
-        m, ctrl, n, views = self.model, self._np["ctrl"], self.substeps, self._views
+        m, ctrl, n, views, post = self.model, self._np["ctrl"], self.substeps, self._views, self._post
         for i in ids:
             d, dctrl = views[i][0], views[i][1]
             dctrl[:] = ctrl[i]
             mujoco.mj_step(m, d, n)
             # mj_step leaves position-dependent quantities at the start of its last substep;
-            # refresh the kinematics so site poses match the returned qpos.
-            mujoco.mj_kinematics(m, d)
+            # "kinematics" refreshes them so site poses match the returned qpos.
+            post(m, d)
         self._gather(ids)
 
     def step(self) -> None:
