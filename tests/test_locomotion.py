@@ -66,3 +66,18 @@ def test_actions_map_onto_the_ctrlrange_and_time_limit_truncates():
     _, _, terminated, truncated, _ = env.step(-torch.ones(2, env.action_dim))
     assert truncated.all() and not terminated.any()  # the 5-step limit is a time-out, not a failure
     env.close()
+
+
+def test_train_and_eval_commands_run_on_locomotion(tmp_path, capsys):
+    import json
+
+    from mixline.cli import main
+    run = tmp_path / "ant"
+    assert main(["train", "--task", "locomotion/ant", "--preset", "smoke", "--run-dir", str(run), "--quiet",
+                 "--set", "run.num_envs=2", "--set", "run.max_iterations=2", "--set", "ppo.horizon=4"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--episodes", "2", "--num-envs", "2", "--json", "--quiet",
+                 "--set", "env.episode_length=10", "--threads", "1"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["task"] == "locomotion/ant" and r["episodes"] == 2 and r["stage_success"] == {}
+    assert set(r["reward_term_means"]) == {"forward", "healthy", "ctrl", "contact"}

@@ -83,6 +83,7 @@ def run_episodes(env, actor, episodes: int, record_success_states: bool = False,
     limit = max_steps if max_steps is not None else (int(quota.max()) + 1) * env.episode_length + 10
     term_sums: dict = {}
     t0 = time.perf_counter()
+    coffee = hasattr(env.task, "state")
     try:
         env.reset()
         if on_step is not None:
@@ -92,11 +93,12 @@ def run_episodes(env, actor, episodes: int, record_success_states: bool = False,
             out.steps += 1
             for k, v in info["reward_terms"].items():
                 term_sums[k] = term_sums.get(k, 0.0) + v.sum()
-            st = env.task.state()
-            force = torch.stack([st.arm_arm_force, st.spoon_cup_force], 1).cpu()
-            if "episode" in info:  # auto-reset replaced the finished worlds (their last step is not seen)
-                force[info["done"].cpu()] = 0.0
-            peak = torch.maximum(peak, force)
+            if coffee:  # contact-force peaks of the bimanual scene
+                st = env.task.state()
+                force = torch.stack([st.arm_arm_force, st.spoon_cup_force], 1).cpu()
+                if "episode" in info:  # auto-reset replaced the finished worlds (their last step is not seen)
+                    force[info["done"].cpu()] = 0.0
+                peak = torch.maximum(peak, force)
             if on_step is not None:
                 on_step(out.steps)
             if "episode" not in info:
@@ -112,7 +114,7 @@ def run_episodes(env, actor, episodes: int, record_success_states: bool = False,
                 out.success.append(ok)
                 out.length.append(int(ep["length"][k]))
                 out.returns.append(float(ep["return"][k]))
-                out.stage_reached.append(int(info["stage_reached"][i]))
+                out.stage_reached.append(int(info["stage_reached"][i]) if "stage_reached" in info else 0)
                 why = [f.split("/", 1)[1] for f in fail_names if bool(info[f][i])]
                 out.failure.append("" if ok and not why else (why[0] if why else "timeout"))
                 out.max_arm_arm_force.append(float(peak[i, 0]))
@@ -132,7 +134,7 @@ def summarize(run: EpisodeRun, stage: str) -> dict:
     k, n = sum(run.success), run.episodes
     lo, hi = wilson_interval(k, n)
     stages = {"grasp_lift": 1, "insert": 2, "stir": 3}
-    names = list(stages) if stage == "full" else [stage]
+    names = list(stages) if stage == "full" else [stage] if stage in stages else []  # locomotion: no stages
     reached = torch.tensor(run.stage_reached) if n else torch.zeros(0)
     failures: dict[str, int] = {}
     for f in run.failure:

@@ -57,8 +57,9 @@ def run(args) -> int:
     sets = parse_sets(args.sets)
     if set(sets) - {"env"}:
         raise ConfigError("eval --set takes env.KEY=VALUE only")
-    env_kw = {**loaded.env, **sets.get("env", {}), "terminate_on_success": True, "truncate_on_success": False,
-              "num_threads": args.threads}
+    env_kw = {**loaded.env, **sets.get("env", {}), "num_threads": args.threads}
+    if task.startswith("coffee/"):  # stage tasks: an episode ends at its success
+        env_kw.update(terminate_on_success=True, truncate_on_success=False)
     if args.state_bank:
         env_kw["state_bank"] = args.state_bank
     if task.split("/")[-1] not in ("insert", "stir"):
