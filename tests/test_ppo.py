@@ -324,3 +324,52 @@ def test_per_arm_credit_learns_and_needs_group_rewards(tmp_path):
         runner.rollout()
     with pytest.raises(ConfigError, match="ppo.credit"):
         PPOConfig(credit="per_arm").build_model(4, 2, groups=None)
+
+
+# -- CQL+PPO ----------------------------------------------------------------------------------------
+def _cql_storage(g, n=32, T=4):
+    st = RolloutStorage(T, n, 4, 2, "cpu")
+    for _ in range(T):
+        st.add(obs=torch.randn(n, 4, generator=g), actions=torch.randn(n, 2, generator=g), loss_mask=torch.ones(n, 2),
+               log_prob=torch.zeros(n, 1), mu=torch.zeros(n, 2), values=torch.zeros(n, 1),
+               rewards=torch.randn(n, 1, generator=g), dones=torch.zeros(n, dtype=torch.bool))
+    return st
+
+
+def _value_gap(cfg, updates=20):
+    """E_D[V] − E_ρ[V] (normalized) after `updates` PPO updates with offline states D ~ N(3, 1)."""
+    torch.manual_seed(0)
+    model = cfg.build_model(4, 2)
+    ppo = PPO(model, cfg)
+    g = torch.Generator().manual_seed(0)
+    offline = torch.randn(256, 4, generator=g) + 3.0
+    if cfg.cql:
+        ppo.offline_obs = offline
+    st = _cql_storage(g)
+    for _ in range(updates):
+        adv, ret = ppo.returns(st, torch.zeros(32, 1))
+        stats = ppo.update(st, adv, ret, g)
+    with torch.no_grad():
+        gap = model.heads(offline)[1].mean() - model.heads(st.obs.reshape(-1, 4))[1].mean()
+    return float(gap), stats, ppo
+
+
+def test_cql_ppo_raises_dataset_values_over_on_policy_ones():
+    base = dict(hidden=(32,), epochs=2, minibatches=2, lr=1e-3, lr_schedule="fixed")
+    plain, _, _ = _value_gap(PPOConfig(**base))
+    cql, stats, _ = _value_gap(PPOConfig(**base, cql=True, cql_target=-100.0, cql_alpha_lr=0.05))
+    assert cql > plain + 0.5, (cql, plain)
+    assert "cql/gap" in stats and stats["cql/alpha_prime"] > 1.0  # the gap stayed above the target: α′ rose
+
+
+def test_cql_ppo_dual_lowers_alpha_prime_below_the_target_and_uses_own_rollouts(tmp_path):
+    _, stats, ppo = _value_gap(PPOConfig(hidden=(16,), epochs=1, minibatches=1, cql=True, cql_target=100.0,
+                                         cql_alpha_lr=0.05), updates=5)
+    assert stats["cql/alpha_prime"] < 1.0  # gap far below the target: α′ decays toward 0
+    cfg = build("toy/reach", {"run": {"num_envs": 8, "max_iterations": 3},
+                              "ppo": {"hidden": [16], "horizon": 4, "epochs": 1, "minibatches": 1, "cql": True,
+                                      "cql_memory": 2}})
+    runner = OnPolicyRunner(cfg, tmp_path / "own", env=ToyReach(8), writer=False)
+    runner.train()
+    assert len(runner.ppo.memory) == 2 and runner.ppo.memory[0].shape == (32, 4)  # D = the last 2 rollouts
+    assert "cql/gap" in runner.history[-1] and "cql/gap" not in runner.history[0]  # no D before the first rollout

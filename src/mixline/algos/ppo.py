@@ -5,6 +5,12 @@ The update reads a `RolloutStorage` whose `loss_mask` marks, per step and action
 the policy is trained on: arms locked or waiting (wait training) and dims the env overrides (the
 auto gripper) are left out of log-probabilities, entropy, KL and the bounds loss.
 
+CQL+PPO (`cql: true`, `mixline train --algo ppo_cql`): the value loss adds
+α′·(E_{s∼ρ}[V(s)] − E_{s∼D}[V(s)] − cql_target) on normalized values, ρ = the minibatch's
+on-policy states, D = states of an offline dataset (`cql_dataset`, a `mixline collect` folder) or,
+without one, of the agent's own last `cql_memory` rollouts; α′ ≥ 0 by dual ascent (it grows while
+the gap exceeds the target). With D drawn from the policy itself the term vanishes in expectation.
+
 Credit (`credit: per_arm`): the env reports each arm's share of the reward (info["group_reward"]),
 the critic has one value per arm, GAE runs per arm, and each arm's log-probability ratio is clipped
 and weighted by its own advantage: the surrogate is the sum of one PPO objective per arm. With one
@@ -55,6 +61,13 @@ class PPOConfig:
     kl_target: float = 0.008
     lr_min: float = 1e-5
     lr_max: float = 1e-2
+    # CQL+PPO (see the module docstring)
+    cql: bool = False
+    cql_dataset: str = ""
+    cql_target: float = 0.0  # τ, in normalized value units
+    cql_alpha_lr: float = 1e-3
+    cql_batch: int = 256  # offline states per minibatch
+    cql_memory: int = 10  # iterations of own rollouts kept as D when there is no dataset
 
     def validate(self) -> None:
         for key in ("horizon", "epochs", "minibatches"):
@@ -71,6 +84,8 @@ class PPOConfig:
                 "config key 'ppo.actor_per_arm' needs 'ppo.shared: false' (separate actor and critic)")
         require(self.reward_scale > 0, f"config key 'ppo.reward_scale' must be > 0, got {self.reward_scale}")
         require(self.credit in ("team", "per_arm"), f"config key 'ppo.credit' must be team or per_arm, got {self.credit!r}")
+        require(self.cql_alpha_lr > 0, f"config key 'ppo.cql_alpha_lr' must be > 0, got {self.cql_alpha_lr}")
+        require(self.cql_batch >= 1 and self.cql_memory >= 1, "config keys 'ppo.cql_batch', 'ppo.cql_memory' must be >= 1")
 
     def build_model(self, obs_dim: int, action_dim: int, obs_clip: float = 5.0,
                     groups: dict[str, list[int]] | None = None) -> ActorCritic:
@@ -101,6 +116,35 @@ class PPO:
         self.lr = self.cfg.lr
         self.skipped_steps = 0  # minibatch steps dropped for a non-finite loss or gradient (whole run)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.lr)
+        if self.cfg.cql:
+            self.log_alpha_prime = torch.zeros((), requires_grad=True)
+            self.alpha_opt = torch.optim.Adam([self.log_alpha_prime], lr=self.cfg.cql_alpha_lr)
+            self.offline_obs: torch.Tensor | None = None  # D from a dataset; else the rollout memory
+            self.memory: list[torch.Tensor] = []
+
+    # -- CQL+PPO: the offline state distribution D -----------------------------------------------
+    def remember(self, obs: torch.Tensor) -> None:
+        """Keep a rollout's observations as D for later updates (when there is no dataset)."""
+        if self.cfg.cql and self.offline_obs is None:
+            self.memory = [*self.memory, obs.reshape(-1, obs.shape[-1]).detach().clone()][-self.cfg.cql_memory:]
+
+    def _offline_states(self, generator: torch.Generator) -> torch.Tensor | None:
+        pool = self.offline_obs if self.offline_obs is not None else (torch.cat(self.memory) if self.memory else None)
+        if pool is None:
+            return None
+        idx = torch.randint(len(pool), (self.cfg.cql_batch,), generator=generator, device=pool.device)
+        return pool[idx]
+
+    def cql_state_dict(self) -> dict:
+        return {"log_alpha_prime": self.log_alpha_prime.detach().clone(), "alpha_opt": self.alpha_opt.state_dict(),
+                "memory": list(self.memory)} if self.cfg.cql else {}
+
+    def load_cql_state_dict(self, d: dict) -> None:
+        if self.cfg.cql and d:
+            with torch.no_grad():
+                self.log_alpha_prime.copy_(d["log_alpha_prime"])
+            self.alpha_opt.load_state_dict(d["alpha_opt"])
+            self.memory = list(d["memory"])
 
     def returns(self, storage: RolloutStorage, last_values: torch.Tensor):
         return gae(storage.rewards, storage.values, storage.dones, last_values, self.cfg.gamma, self.cfg.lam)
@@ -125,6 +169,8 @@ class PPO:
             perm = torch.randperm(total, generator=generator, device=data["obs"].device)
             for start in range(0, size * cfg.minibatches, size):
                 mb = {k: v[perm[start:start + size]] for k, v in data.items()}
+                if cfg.cql:
+                    mb["offline_obs"] = self._offline_states(generator)
                 stats = self._step(mb)
                 for k, v in stats.items():
                     sums[k] = sums.get(k, 0.0) + v
@@ -163,6 +209,16 @@ class PPO:
         b = cfg.soft_bound
         bounds = ((((mu - b).clamp_min(0) ** 2 + (mu + b).clamp_max(0) ** 2) * mask).sum(-1) / active).mean()
         loss = surrogate + cfg.value_coef * v_loss - cfg.entropy_coef * entropy + cfg.bounds_coef * bounds
+        cql_stats = {}
+        if cfg.cql and mb.get("offline_obs") is not None:
+            gap = value_n.mean() - model.heads(mb["offline_obs"])[1].mean()  # E_ρ V − E_D V (normalized)
+            alpha_prime = self.log_alpha_prime.exp()
+            loss = loss + alpha_prime.detach() * (gap - cfg.cql_target)
+            shared_gap = distributed.mean_scalar(gap.detach()).to(gap.dtype) if distributed.enabled() else gap.detach()
+            self.alpha_opt.zero_grad(set_to_none=True)
+            (-(alpha_prime * (shared_gap - cfg.cql_target))).backward()  # dual ascent on α′
+            self.alpha_opt.step()
+            cql_stats = {"cql/gap": gap.item(), "cql/alpha_prime": alpha_prime.item()}
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         distributed.average_gradients(model.parameters())
@@ -177,4 +233,5 @@ class PPO:
         clip_frac = ((ratio - 1).abs() > cfg.clip).float().mean()
         return {"loss/policy": surrogate.item(), "loss/value": v_loss.item(), "loss/entropy": entropy.item(),
                 "loss/bounds": bounds.item(), "ppo/kl": kl.item(), "ppo/clip_fraction": clip_frac.item(),
-                "ppo/grad_norm": grad_norm.item(), "ppo/lr_mean": lr_used, "ppo/skipped_steps": float(skipped)}
+                "ppo/grad_norm": grad_norm.item(), "ppo/lr_mean": lr_used, "ppo/skipped_steps": float(skipped),
+                **cql_stats}

@@ -26,6 +26,8 @@ def add_parser(subparsers) -> None:
                    help="override a config key, e.g. ppo.lr=3e-4, run.num_envs=128, env.gripper=auto, wait=off")
     p.add_argument("--run-dir", default=None, help="output folder (default runs/train/<stage>-<preset>-s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue the checkpoint in --run-dir")
+    p.add_argument("--algo", choices=("ppo", "ppo_cql"), default="ppo",
+                   help="ppo_cql: CQL+PPO (ppo.cql=true; D = ppo.cql_dataset or the agent's own earlier rollouts)")
     p.add_argument("--bank-from", choices=("expert",), default=None,
                    help="insert/stir: build the start state bank with the scripted expert "
                         "(otherwise pass --set env.state_bank=FILE, e.g. from `mixline eval --save-bank`)")
@@ -74,7 +76,7 @@ def run(args) -> int:
         cfg = TrainConfig.from_dict(d)
         run_dir = Path(args.run_dir)
     else:
-        cfg = make_config(args.task, args.preset, args.sets)
+        cfg = make_config(args.task, args.preset, (["ppo.cql=true"] if args.algo == "ppo_cql" else []) + args.sets)
         run_dir = Path(args.run_dir) if args.run_dir else _default_run_dir(cfg)
         if (run_dir / "checkpoints" / "latest.pt").exists():
             raise ConfigError(f"run folder {run_dir} already holds a checkpoint; pass --resume to continue it "

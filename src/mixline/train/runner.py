@@ -47,6 +47,10 @@ class OnPolicyRunner:
         self.model = cfg.ppo.build_model(env.obs_dim, env.action_dim, groups=env.task.action_groups).to(self.device)
         distributed.broadcast_module(self.model)  # every rank starts from rank 0's parameters
         self.ppo = PPO(self.model, cfg.ppo)
+        if cfg.ppo.cql and cfg.ppo.cql_dataset:  # CQL+PPO: D = the dataset's states
+            from mixline.data.dataset import load_flat
+            flat = load_flat(cfg.ppo.cql_dataset, obs_dim=env.obs_dim)
+            self.ppo.offline_obs = torch.as_tensor(flat["observations"], device=self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed + 1 + 7919 * distributed.rank())
         task = env.task
         self.wait = WaitSchedule(cfg.wait, task.action_groups, env.action_dim, task.passive_actions(), self.device)
@@ -73,7 +77,7 @@ class OnPolicyRunner:
                 "wait": self.wait.state_dict(), "env": self.env.state_dict(), "obs": self.obs.clone(),
                 "reached": self.reached.clone(), "subgoal": None if self.subgoal is None else self.subgoal.clone(),
                 "recent_success": list(self.recent_success), "history": self.history,
-                "skipped_steps": self.ppo.skipped_steps,
+                "skipped_steps": self.ppo.skipped_steps, "cql": self.ppo.cql_state_dict(),
                 "model_spec": {"obs_dim": self.env.obs_dim, "action_dim": self.env.action_dim,
                                "action_groups": dict(self.env.task.action_groups)}}
 
@@ -82,6 +86,7 @@ class OnPolicyRunner:
         self.ppo.optimizer.load_state_dict(d["optimizer"])
         self.ppo.lr = d["lr"]
         self.ppo.skipped_steps = d.get("skipped_steps", 0)
+        self.ppo.load_cql_state_dict(d.get("cql", {}))
         self.generator.set_state(d["generator"])
         checkpoint.set_rng_state(d["rng"])
         self.wait.load_state_dict(d["wait"])
@@ -178,6 +183,7 @@ class OnPolicyRunner:
         torch.set_num_threads(self._learn_threads())
         adv, ret = self.ppo.returns(self.storage, ro["last_values"])
         stats = self.ppo.update(self.storage, adv, ret, self.generator)
+        self.ppo.remember(self.storage.obs)  # CQL+PPO without a dataset: D = earlier rollouts
         self.model.obs_norm.update(self.storage.obs)  # the next rollout and update see the new statistics
         t2 = time.perf_counter()
         self.iteration += 1
