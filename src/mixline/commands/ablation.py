@@ -1,0 +1,68 @@
+"""`mixline ablation`: PPO vs CQL+PPO over tasks and seeds, curves and a table."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from mixline.config import ConfigError
+
+ALIASES = {"ant": "locomotion/ant", "humanoid": "locomotion/humanoid"}
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "ablation", help="PPO vs CQL+PPO over tasks and seeds: learning curves and a table",
+        description="Trains every (task, algo, seed) with `mixline train --preset PRESET --algo ALGO` one after "
+                    "another (a finished run is kept and skipped, an interrupted one resumed), then draws one "
+                    "panel per task (mean and 95%% t-band over seeds) and a table of final returns / success "
+                    "(mean over the last 10%% of iterations, 95%% t-interval over seeds).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--tasks", default="ant,humanoid,coffee/grasp_lift", help="comma-separated (ant, humanoid aliases)")
+    p.add_argument("--algos", default="ppo,ppo_cql")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra training overrides for every run")
+    p.add_argument("--out", default="runs/ablation")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from mixline.data.atomic import atomic_write_text
+    from mixline.envs.registry import REGISTRY
+    from mixline.pipeline import _cli
+    from mixline.report.ablation import plot, table
+
+    tasks = [ALIASES.get(t.strip(), t.strip()) for t in args.tasks.split(",") if t.strip()]
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    bad = [t for t in tasks if t not in REGISTRY] + [a for a in algos if a not in ("ppo", "ppo_cql")]
+    if bad or not tasks or not algos or args.seeds < 1:
+        raise ConfigError(f"ablation: unknown task(s)/algo(s) {bad} or --seeds < 1 (tasks: {sorted(REGISTRY)}, "
+                          "algos: ppo, ppo_cql)")
+    out = Path(args.out)
+    runs: dict = {t: {a: [] for a in algos} for t in tasks}
+    wall: dict = {}
+    for t in tasks:
+        for a in algos:
+            for s in range(args.seeds):
+                d = out / t.replace("/", "_") / a / f"s{s}"
+                done = d / "done.json"
+                if not done.is_file():
+                    if not args.quiet:
+                        print(f"[ablation] {t} {a} seed {s}", file=sys.stderr, flush=True)
+                    sets = [x for kv in args.sets for x in ("--set", kv)]
+                    argv = (["train", "--run-dir", str(d), "--resume", "--quiet"]
+                            if (d / "checkpoints" / "latest.pt").exists() else
+                            ["train", "--task", t, "--preset", args.preset, "--algo", a, "--run-dir", str(d),
+                             "--quiet", "--set", f"run.seed={s}", *sets])
+                    atomic_write_text(done, json.dumps(_cli(argv)))
+                wall[str(d)] = json.loads(done.read_text())["wall_clock_s"]
+                runs[t][a].append(d)
+    png = plot(runs, out / "ablation.png")
+    md = table(runs, wall)
+    atomic_write_text(out / "ablation.md", md + "\n")
+    print(md if not args.quiet else json.dumps({"plot": str(png), "table": str(out / "ablation.md")}))
+    return 0

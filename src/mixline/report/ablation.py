@@ -1,0 +1,89 @@
+"""The PPO vs CQL+PPO ablation: runs per (task, algo, seed), learning curves with a 95% band over
+seeds (one panel per task), and a table of final returns and success with 95% intervals."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from mixline.data.atomic import atomic_path
+from mixline.report.curves import read_history
+
+# two-sided 95% Student-t quantiles by degrees of freedom (few seeds: the normal 1.96 is too narrow)
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
+FINAL_FRACTION = 0.1  # "final" = mean over the last 10% of a run's iterations
+
+
+def mean_ci(xs) -> tuple[float, float, float]:
+    """(mean, low, high) of the 95% t-interval of the mean (low = high = mean for one value)."""
+    x = np.asarray(xs, dtype=float)
+    m = float(x.mean())
+    if len(x) < 2:
+        return m, m, m
+    half = T95.get(len(x) - 1, 1.96) * float(x.std(ddof=1)) / math.sqrt(len(x))
+    return m, m - half, m + half
+
+
+def series(run_dir, key: str) -> tuple[np.ndarray, np.ndarray]:
+    h = [r for r in read_history(run_dir) if key in r]
+    return np.array([r["env_steps"] for r in h], float), np.array([r[key] for r in h], float)
+
+
+def final_value(run_dir, key: str) -> float:
+    _, y = series(run_dir, key)
+    if len(y) == 0:
+        return float("nan")
+    k = max(1, int(len(y) * FINAL_FRACTION))
+    return float(y[-k:].mean())
+
+
+def metric_of(task: str) -> tuple[str, str]:
+    """(history key, label): return for locomotion, rolling task success for the coffee stages."""
+    return ("rollout/success_rolling", "success") if task.startswith("coffee/") else ("rollout/return", "return")
+
+
+def plot(runs: dict, out) -> Path:
+    """`runs`: {task: {algo: [run_dir per seed]}} -> one panel per task, mean and 95% band per algo."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 3.8), squeeze=False)
+    for ax, (task, algos) in zip(axes[0], runs.items()):
+        key, label = metric_of(task)
+        for k, (algo, dirs) in enumerate(algos.items()):
+            curves = [series(d, key) for d in dirs]
+            curves = [c for c in curves if len(c[0])]
+            if not curves:
+                continue
+            grid = np.linspace(0, min(c[0][-1] for c in curves), 100)
+            ys = np.stack([np.interp(grid, x, y) for x, y in curves])
+            m = ys.mean(0)
+            ax.plot(grid, m, color=f"C{k}", label=f"{algo} ({len(curves)} seeds)")
+            if len(curves) > 1:
+                half = T95.get(len(curves) - 1, 1.96) * ys.std(0, ddof=1) / math.sqrt(len(curves))
+                ax.fill_between(grid, m - half, m + half, color=f"C{k}", alpha=0.2)
+        ax.set(title=task, xlabel="env steps", ylabel=label)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+    return out
+
+
+def table(runs: dict, wall: dict) -> str:
+    lines = ["| task | algo | seeds | final (mean, 95% CI) | per seed | env steps | wall-clock per run (min) |",
+             "|---|---|---|---|---|---|---|"]
+    for task, algos in runs.items():
+        key, label = metric_of(task)
+        for algo, dirs in algos.items():
+            finals = [final_value(d, key) for d in dirs]
+            m, lo, hi = mean_ci(finals)
+            steps = [series(d, key)[0][-1] if len(series(d, key)[0]) else 0 for d in dirs]
+            minutes = [wall.get(str(d), float("nan")) / 60 for d in dirs]
+            lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {m:.3g} ({lo:.3g} to {hi:.3g}) | "
+                         f"{', '.join(f'{x:.3g}' for x in finals)} | {int(np.mean(steps))} | "
+                         f"{np.mean(minutes):.1f} |")
+    return "\n".join(lines)
