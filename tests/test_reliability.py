@@ -49,6 +49,19 @@ def test_nan_worlds_are_reset_counted_and_leave_the_others_untouched():
     env.close(), twin.close()
 
 
+def test_a_world_mujoco_reset_itself_is_caught_on_any_task():
+    """MuJoCo resets a diverging world inside mj_step (state finite again, clock back near 0)."""
+    env = mixline.make_env("locomotion/ant", 3, seed=0, num_threads=1)
+    env.reset()
+    for _ in range(3):
+        env.step(torch.zeros(3, env.action_dim))
+    env.backend.datas[1].qvel[:] = math.nan
+    obs, _, terminated, _, info = env.step(torch.zeros(3, env.action_dim))
+    assert info["physics_fault"].tolist() == [False, True, False] and terminated[1] and env.physics_faults == 1
+    assert torch.isfinite(obs).all()
+    env.close()
+
+
 def test_a_non_finite_observation_is_caught_whatever_the_task_says():
     env = mixline.make_env("coffee/grasp_lift", 3, seed=0, num_threads=1, group_rewards=True)
     env.reset()

@@ -12,12 +12,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
-
-TASKS = ("coffee/grasp_lift", "coffee/insert", "coffee/stir", "coffee/full")
+TASKS = ("coffee/grasp_lift", "coffee/insert", "coffee/stir", "coffee/full", "locomotion/ant", "locomotion/humanoid")
 
 
-def _pattern(name: str, step: int, shape, g: torch.Generator) -> torch.Tensor:
+def _pattern(name: str, step: int, shape, g):
+    import torch
     if name == "random":
         return torch.rand(shape, generator=g) * 2 - 1
     if name == "saturated_high":
@@ -56,6 +55,8 @@ def _banks(folder: Path, num_envs: int, seed: int, log) -> dict[str, str]:
 
 def soak_task(task: str, num_envs: int, cycles: int, steps: int, warmup_cycles: int, seed: int,
               state_bank: str = "", inject: bool = False) -> dict:
+    import torch
+
     from mixline.envs.registry import make_env
     kw = {"state_bank": state_bank} if state_bank else {}
     env = make_env(task, num_envs=num_envs, seed=seed, **kw)

@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+from mixline.bench.soak import TASKS as SOAK_TASKS
 from mixline.config import ConfigError
 
 
@@ -55,7 +56,7 @@ def add_parser(subparsers) -> None:
                     "and memory growth after the warm-up cycles (bar: no NaN out, growth < 5%%). insert and "
                     "stir start from scripted-expert state banks built first.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    s.add_argument("--tasks", default="coffee/grasp_lift,coffee/insert,coffee/stir,coffee/full",
+    s.add_argument("--tasks", default=",".join(SOAK_TASKS),
                    help="comma-separated task names")
     s.add_argument("--num-envs", type=int, default=16)
     s.add_argument("--cycles", type=int, default=20)

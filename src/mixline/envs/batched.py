@@ -4,8 +4,9 @@ step(actions) -> (obs, reward, terminated, truncated, info), all leading size nu
 finish are reset inside the same call; their last observation is in info["final_obs"] (rows where
 info["done"] is set), so value bootstrapping at time-outs sees the true final state.
 
-Physics faults: a world whose observation or reward is not finite after a step (or that the task
-flags as "failure/physics_fault", e.g. MuJoCo reset it after a divergence) is terminated and reset
+Physics faults: a world whose observation or reward is not finite after a step, whose clock went
+back (MuJoCo resets a diverging world itself, with a warning), or that the task flags as
+"failure/physics_fault" is terminated and reset
 in the same call, its reward, terms and final observation are zeroed (NaN never leaves the env),
 and it is counted: info["physics_fault"] (N,) bool and `physics_faults` (a running total). The
 other worlds are untouched.
@@ -34,6 +35,8 @@ class BatchedEnv:
         self.episode_step = torch.zeros(n, dtype=torch.long, device=self.device)
         self.episode_return = torch.zeros(n, dtype=torch.float32, device=self.device)
         self._obs = None
+        self._clock = backend.time.clone()  # each world's simulation time after the last step or reset
+        self._half_step = 0.5 * backend.model.opt.timestep * backend.substeps
         self.physics_faults = 0  # worlds found faulty and reset since construction (checkpointed)
         self.last_info: dict | None = None  # info of the last step (actors that need sub-goal flags)
 
@@ -53,6 +56,7 @@ class BatchedEnv:
         self.episode_step.zero_()
         self.episode_return.zero_()
         self._obs = self.task.observe()
+        self._clock = self.backend.time.clone()
         self.last_info = None
         return self._obs.clone()
 
@@ -85,6 +89,7 @@ class BatchedEnv:
             self.episode_step[ids] = 0
             self.episode_return[ids] = 0
             obs[ids] = self.task.observe()[ids]
+        self._clock = self.backend.time.clone()
         self._obs = obs
         self.last_info = info
         return obs.clone(), res.reward, terminated, truncated, info
@@ -92,6 +97,7 @@ class BatchedEnv:
     def _faults(self, obs: torch.Tensor, res) -> torch.Tensor:
         """(N,) worlds that faulted this step; sanitizes `obs` and `res` in place for them."""
         fault = ~torch.isfinite(obs.sum(1) + res.reward)  # one reduction: NaN/inf survive sums
+        fault |= self.backend.time < self._clock + self._half_step  # MuJoCo reset it mid-step
         flagged = res.extras.get("failure/physics_fault")
         if flagged is not None:
             fault |= flagged
@@ -132,6 +138,7 @@ class BatchedEnv:
         self.episode_return.copy_(d["episode_return"])
         self.generator.set_state(d["generator"])
         self.physics_faults = int(d.get("physics_faults", 0))
+        self._clock = self.backend.time.clone()
         self._obs = None if d["obs"] is None else d["obs"].clone().to(self.device)
 
     def get_physics_state(self, env_ids) -> np.ndarray:
@@ -140,6 +147,7 @@ class BatchedEnv:
 
     def set_physics_state(self, env_ids, states: np.ndarray) -> None:
         self.backend.set_state(env_ids, states)
+        self._clock = self.backend.time.clone()
         self.task.after_reset(torch.as_tensor(np.asarray(env_ids), device=self.device).reshape(-1))
         self._obs = self.task.observe()
 
