@@ -188,3 +188,14 @@ def test_soak_bench_runs_adversarial_cycles_and_catches_injected_faults(capsys):
         assert t["faults_injected"] == 3 and t["physics_faults"] >= 3 and t["rss_growth"] is not None
     assert main(["bench", "soak", "--tasks", "coffee/nope", "--quiet"]) == 2
     assert "unknown task" in capsys.readouterr().err
+
+
+def test_a_checkpoint_for_another_observation_size_is_a_clear_error(tmp_path, capsys):
+    from mixline.cli import main
+    run = tmp_path / "coffee"
+    assert main(["train", "--preset", "smoke", "--run-dir", str(run), "--quiet", "--set", "run.num_envs=2",
+                 "--set", "run.max_iterations=1", "--set", "ppo.horizon=4"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--task", "locomotion/ant", "--episodes", "1", "--num-envs", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "maps 74 -> 18" in err and "locomotion/ant has obs 105" in err and "Traceback" not in err

@@ -57,7 +57,8 @@ def run(args) -> int:
     sets = parse_sets(args.sets)
     if set(sets) - {"env"}:
         raise ConfigError("eval --set takes env.KEY=VALUE only")
-    env_kw = {**loaded.env, **sets.get("env", {}), "num_threads": args.threads}
+    same_family = task.split("/")[0] == loaded.task.split("/")[0]  # coffee env keys mean nothing to ant
+    env_kw = {**(loaded.env if same_family else {}), **sets.get("env", {}), "num_threads": args.threads}
     if task.startswith("coffee/"):  # stage tasks: an episode ends at its success
         env_kw.update(terminate_on_success=True, truncate_on_success=False)
     if args.state_bank:
