@@ -6,11 +6,12 @@ defaults:
   ppo: {horizon: 32, epochs: 5, minibatches: 4, shared: false, actor_per_arm: true, init_log_std: -1.0, lr_schedule: fixed, lr: 3.0e-4}
 tasks:
   coffee/grasp_lift:
-    # Per-arm credit and the grasp_pose term: docs/training.md and docs/RESULTS.md (runs table).
+    # Per-arm credit, the grasp_pose term, lift weight 10 and the auto gripper's latch (auto_hold):
+    # docs/training.md and docs/RESULTS.md (runs table).
     # Wait training here is the in-episode rule (an arm holding its lifted object keeps still until
     # the other has lifted its own); sequential arm phases cost the 90-minute budget twice over.
     ppo: {credit: per_arm}
-    env: {<<: *coffee_env, w_grasp_pose: 4.0}
+    env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true}
     wait: {phases: []}
   coffee/insert: {env: *coffee_env, wait: {phases: []}}
   coffee/stir: {env: *coffee_env, wait: {phases: []}}
