@@ -7,8 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mixline.data.atomic import atomic_path
-from mixline.report.curves import read_history
+from mixline.report.curves import read_history, save_figure
 
 # two-sided 95% Student-t quantiles by degrees of freedom (few seeds: the normal 1.96 is too narrow)
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
@@ -66,11 +65,7 @@ def plot(runs: dict, out) -> Path:
         ax.set(title=task, xlabel="env steps", ylabel=label)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    out = Path(out)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def table(runs: dict, wall: dict) -> str:

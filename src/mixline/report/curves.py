@@ -63,9 +63,16 @@ def plot_runs(runs: dict[str, str | Path], out, title: str = "") -> Path:
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    out = Path(out)
+    return save_figure(fig, out, dpi=110)
+
+
+def save_figure(fig, out, dpi: int = 100) -> Path:
+    """Write a matplotlib figure atomically (format from the suffix) and close it."""
+    import matplotlib.pyplot as plt
+
     from mixline.data.atomic import atomic_path
+    out = Path(out)
     with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=110, format=out.suffix.lstrip(".") or "png")
+        fig.savefig(tmp, dpi=dpi, format=out.suffix.lstrip(".") or "png")
     plt.close(fig)
     return out

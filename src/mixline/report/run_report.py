@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from mixline.data.atomic import atomic_path, atomic_write_text
-from mixline.report.curves import plot_runs, read_history
+from mixline.data.atomic import atomic_write_text
+from mixline.report.curves import plot_runs, read_history, save_figure
 
 OFFLINE_SERIES = (("loss/bellman", "Bellman loss"), ("cql/gap", "CQL gap"), ("cql/alpha_prime", "α′"),
                   ("loss/actor", "actor loss"))
@@ -24,11 +24,7 @@ def plot_offline(run_dir, out) -> Path:
             ax.plot(*zip(*pts), lw=1.2)
         ax.set(title=name, xlabel="update")
     fig.tight_layout()
-    out = Path(out)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def _row(name: str, what: str, r: dict | None) -> str:

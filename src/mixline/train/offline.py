@@ -11,9 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import signal
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,9 +19,9 @@ import torch
 
 from mixline.algos.cql import CQL, CQLConfig
 from mixline.config import ConfigError, apply_overrides, require
-from mixline.data.atomic import atomic_write_text
 from mixline.train import checkpoint
 from mixline.train.config import PRESET_DIR, load_preset, merge_sections, parse_sets
+from mixline.train.runlog import RunLog, stop_on_signals
 
 OFFLINE_PRESETS = PRESET_DIR.parent / "offline"
 SECTIONS = ("run", "cql")
@@ -101,7 +98,7 @@ class OfflineRunner:
         self.generator = torch.Generator().manual_seed(cfg.run.seed + 1)
         self.elapsed_s = 0.0
         self.history: list[dict] = []
-        self._writer_enabled, self.writer = writer, None
+        self.runlog = RunLog(self.run_dir, tensorboard=writer)
 
     @property
     def steps(self) -> int:
@@ -143,60 +140,41 @@ class OfflineRunner:
         rec = {"update": self.steps, "elapsed_s": round(self.elapsed_s, 3),
                **{k: v / n for k, v in sums.items()}, "perf/updates_per_s": n / dt if dt > 0 else 0.0}
         self.history.append(rec)
-        with open(self.run_dir / "history.jsonl", "a") as f:
-            f.write(json.dumps(rec) + "\n")
-        if self._writer_enabled:
-            if self.writer is None:
-                from torch.utils.tensorboard import SummaryWriter
-                self.writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.steps)
-            for k, v in rec.items():
-                if k != "update" and isinstance(v, (int, float)) and math.isfinite(v):
-                    self.writer.add_scalar(k, v, self.steps)
+        self.runlog.append(rec, step=self.steps, purge_step=self.steps, skip="update")
         return rec
 
     def train(self, progress=None) -> str:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(self.run_dir / "config.json", json.dumps(self.cfg.to_dict(), indent=1))
-        atomic_write_text(self.run_dir / "history.jsonl", "".join(json.dumps(r) + "\n" for r in self.history))
+        self.runlog.start(self.cfg.to_dict(), self.history)
         torch.set_num_threads(self.cfg.run.threads or torch.get_num_threads())
-        stop = {"signal": None}
-
-        def on_signal(signum, frame):
-            stop["signal"] = signum
-
-        handlers = {}
-        if threading.current_thread() is threading.main_thread():
-            handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         sums: dict[str, float] = {}
         n, t_log = 0, time.perf_counter()
         reason = self.done_reason()
-        try:
-            while reason is None:
-                t0 = time.perf_counter()
-                stats = self.algo.update(self.batch())
-                self.elapsed_s += time.perf_counter() - t0
-                for k, v in stats.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                n += 1
-                if self.steps % self.cfg.run.log_every == 0:
-                    rec = self._record(sums, n, time.perf_counter() - t_log)
-                    sums, n, t_log = {}, 0, time.perf_counter()
-                    if progress is not None:
-                        progress(rec)
-                if self.steps % self.cfg.run.checkpoint_every == 0:
-                    self.save()
-                reason = "interrupted" if stop["signal"] is not None else self.done_reason()
-        finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
-            if self.writer is not None:
-                self.writer.flush()
+        with stop_on_signals() as stop:
+            try:
+                while reason is None:
+                    t0 = time.perf_counter()
+                    stats = self.algo.update(self.batch())
+                    self.elapsed_s += time.perf_counter() - t0
+                    for k, v in stats.items():
+                        sums[k] = sums.get(k, 0.0) + v
+                    n += 1
+                    if self.steps % self.cfg.run.log_every == 0:
+                        rec = self._record(sums, n, time.perf_counter() - t_log)
+                        sums, n, t_log = {}, 0, time.perf_counter()
+                        if progress is not None:
+                            progress(rec)
+                    if self.steps % self.cfg.run.checkpoint_every == 0:
+                        self.save()
+                    reason = "interrupted" if stop["signal"] is not None else self.done_reason()
+            except KeyboardInterrupt:  # a second SIGINT: the last periodic checkpoint stands
+                return "interrupted"
+            finally:
+                self.runlog.flush()
         self.save()
         return reason
 
     def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
+        self.runlog.close()
 
 
 def load_offline(path) -> dict:

@@ -7,10 +7,7 @@ resumed run repeats an uninterrupted one bit-for-bit on CPU.
 """
 from __future__ import annotations
 
-import json
-import math
 import signal
-import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -22,9 +19,9 @@ from mixline.algos.networks import gaussian_log_prob
 from mixline.algos.ppo import PPO
 from mixline.algos.storage import RolloutStorage
 from mixline.algos.wait import WaitSchedule, current_subgoal
-from mixline.data.atomic import atomic_write_text
 from mixline.train import checkpoint
 from mixline.train.config import TrainConfig
+from mixline.train.runlog import RunLog, stop_on_signals
 
 
 def make_train_env(cfg: TrainConfig, num_envs: int | None = None, seed: int | None = None):
@@ -65,8 +62,7 @@ class OnPolicyRunner:
         self.history: list[dict] = []
         self.recent_success: deque[bool] = deque(maxlen=cfg.run.success_window)
         self.obs = env.reset()
-        self._writer_enabled = writer
-        self.writer = None
+        self.runlog = RunLog(self.run_dir, tensorboard=writer)
 
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -237,59 +233,35 @@ class OnPolicyRunner:
             return "stop_success"
         return None
 
-    def _tb(self, record: dict) -> None:
-        if not self._writer_enabled:
-            return
-        if self.writer is None:
-            from torch.utils.tensorboard import SummaryWriter
-            self.writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.iteration)
-        for k, v in record.items():
-            if k != "iteration" and isinstance(v, (int, float)) and math.isfinite(v):
-                self.writer.add_scalar(k, v, record["env_steps"])
-
     def train(self, progress=None) -> str:
         """Iterate until a stop condition; checkpoints every run.checkpoint_every iterations and at
         the end. SIGINT/SIGTERM finish the current iteration, save and stop ("interrupted"); a
         second SIGINT stops at once (the last periodic checkpoint stands). Returns the stop reason."""
         main = distributed.is_main()  # only rank 0 writes logs and checkpoints
         if main:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(self.run_dir / "config.json", json.dumps(self.cfg.to_dict(), indent=1))
-            # history.jsonl mirrors the checkpoint (a resumed run drops what came after it)
-            atomic_write_text(self.run_dir / "history.jsonl", "".join(json.dumps(r) + "\n" for r in self.history))
-        stop = {"signal": None}
+            self.runlog.start(self.cfg.to_dict(), self.history)
 
-        def on_signal(signum, frame):
-            if stop["signal"] is not None and signum == signal.SIGINT:
-                raise KeyboardInterrupt
-            stop["signal"] = signum
+        def announce(signum):
             self.log(f"signal {signal.Signals(signum).name}: finishing iteration {self.iteration + 1}, then saving")
 
-        handlers = {}
-        if threading.current_thread() is threading.main_thread():
-            handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        reason = distributed.broadcast_object(self.done_reason())
-        try:
-            while reason is None:
-                rec = self.train_iteration()
-                if main:
-                    self._tb(rec)
-                    with open(self.run_dir / "history.jsonl", "a") as f:
-                        f.write(json.dumps(rec) + "\n")
-                if progress is not None:
-                    progress(rec)
-                if self.iteration % self.cfg.run.checkpoint_every == 0:
-                    self.save()
-                interrupted = distributed.any_rank(stop["signal"] is not None)
-                reason = "interrupted" if interrupted else distributed.broadcast_object(self.done_reason())
-        except KeyboardInterrupt:
-            # mid-iteration state cannot be resumed exactly: the last periodic checkpoint stands
-            return "interrupted"
-        finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
-            if self.writer is not None:
-                self.writer.flush()
+        with stop_on_signals(announce) as stop:
+            reason = distributed.broadcast_object(self.done_reason())
+            try:
+                while reason is None:
+                    rec = self.train_iteration()
+                    if main:
+                        self.runlog.append(rec, step=rec["env_steps"], purge_step=self.iteration, skip="iteration")
+                    if progress is not None:
+                        progress(rec)
+                    if self.iteration % self.cfg.run.checkpoint_every == 0:
+                        self.save()
+                    interrupted = distributed.any_rank(stop["signal"] is not None)
+                    reason = "interrupted" if interrupted else distributed.broadcast_object(self.done_reason())
+            except KeyboardInterrupt:
+                # mid-iteration state cannot be resumed exactly: the last periodic checkpoint stands
+                return "interrupted"
+            finally:
+                self.runlog.flush()
         self.save()
         return reason
 
@@ -304,6 +276,5 @@ class OnPolicyRunner:
         return bool(torch.equal(lo, hi))
 
     def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
+        self.runlog.close()
         self.env.close()
