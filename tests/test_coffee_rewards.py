@@ -209,8 +209,13 @@ def test_real_grasp_scores_full_marks():
 def test_insert_terms_grow_over_and_into_the_cup(st, cfg):
     xy = [f(R.insert_xy(with_tip(st, (r, 0.0, H + 0.02)))) for r in (0.2, 0.08, 0.03, 0.01, 0.0)]
     assert increasing(xy) and xy[-1] == 1.0
-    depth = [f(R.insert_depth(with_tip(st, (0.005, 0.0, z)), cfg)) for z in (H + 0.02, H - 0.01, H - 0.03, H - 0.05)]
-    assert depth[0] == 0 and depth[1] < depth[2] < depth[3] == 1.0
+    top = H + cfg.insert_entry_height  # the entry point, where insert_approach peaks
+    depth = [f(R.insert_depth(with_tip(st, (0.005, 0.0, z)), cfg)) for z in (top + 0.01, top, H, H - 0.03, H - 0.05)]
+    assert depth[0] == depth[1] == 0 and depth[1] < depth[2] < depth[3] < depth[4] == 1.0
+    # No dip on the way down from the entry point: what depth gains beats what approach loses.
+    total = [f(cfg.w_insert_depth * R.insert_depth(s, cfg) + cfg.w_insert_approach * R.insert_approach(s, cfg))
+             for s in (with_tip(st, (0.0, 0.0, z)) for z in (top, top - 0.01, H, H - 0.02, H - 0.04))]
+    assert increasing(total)
     assert f(R.insert_depth(with_tip(st, (0.05, 0.0, H - 0.03)), cfg)) == 0  # beside the cup
     assert f(R.insert_depth(with_tip(st, (0.0, 0.0, -0.02)), cfg)) == 0  # under it
     rot = st.obj_rot.clone()

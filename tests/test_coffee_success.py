@@ -1,4 +1,5 @@
 """Stage-1 success and failure predicates on states that should and should not count."""
+import dataclasses
 import mujoco
 import numpy as np
 import pytest
@@ -186,6 +187,45 @@ def test_auto_gripper_keeps_a_held_object_when_around_fails(monkeypatch):
     st = env.task.state()
     assert torch.equal(env.task.targets[0, [7, 8, 16, 17]], torch.zeros(4, dtype=torch.float64))
     assert bool(st.held.all()) and bool((st.obj_height > 0.1).all())  # still held and lifted
+    env.close()
+
+
+def test_auto_hold_keeps_an_object_in_hand_through_lost_contact(monkeypatch):
+    """A closed gripper whose fingers lose contact for a moment stays closed while its object is
+    within hold_radius of the TCP; with hold_radius 0 the same moment lets go."""
+    from mixline.tasks.coffee import rewards as R
+    from mixline.tasks.coffee.state import CoffeeState
+
+    def after_contact_loss(radius):
+        env = make(gripper="auto", auto_hold=True, hold_radius=radius)
+        drive(env, ["spoon", "cup"], close=False)
+        with monkeypatch.context() as m:
+            m.setattr(R, "around", lambda st: torch.zeros(st.q.shape[0], 2, dtype=torch.float64))
+            m.setattr(CoffeeState, "held", property(lambda self: torch.zeros(self.q.shape[0], 2, dtype=torch.bool)))
+            env.step(torch.zeros(1, 18))
+            env.step(torch.zeros(1, 18))
+            fingers = env.task.targets[0, [7, 8, 16, 17]].clone()
+        env.close()
+        return fingers
+
+    assert torch.equal(after_contact_loss(0.02), torch.zeros(4, dtype=torch.float64))
+    assert torch.allclose(after_contact_loss(0.0), torch.full((4,), 0.04, dtype=torch.float64))
+
+
+def test_insert_counts_a_drop_only_when_the_object_leaves_the_hand(monkeypatch):
+    """Stage 2: both fingers off the object for longer than drop_grace_steps is a drop only when
+    the object is also out of hold_radius."""
+    from mixline.tasks.coffee.state import CoffeeState
+    monkeypatch.setattr(CoffeeState, "held", property(lambda self: torch.zeros(self.q.shape[0], 2, dtype=torch.bool)))
+    env = mixline.make_env("coffee/insert", num_envs=1, seed=0, drop_grace_steps=0, num_threads=1)
+    env.reset()
+    task = env.task
+    st = task.state()
+    near = torch.linalg.vector_norm(st.grasp_pos - st.grip_pos, dim=-1)
+    task.cfg = dataclasses.replace(task.cfg, hold_radius=float(near.max()) + 0.01)  # both in hand
+    assert not bool(task.failures(st)["dropped"][0])
+    task.cfg = dataclasses.replace(task.cfg, hold_radius=float(near.min()) / 2)  # neither
+    assert bool(task.failures(st)["dropped"][0])
     env.close()
 
 

@@ -26,7 +26,10 @@ class CoffeeConfig:
     # "learned": the policy's finger actions drive the fingers; "auto": as in the reference, the
     # fingers close when the around test holds (pads on both sides of the object), else open.
     gripper: Literal["learned", "auto"] = "learned"
-    auto_hold: bool = False  # auto mode: a closed gripper stays closed while both fingers touch the object
+    auto_hold: bool = False  # auto mode: a closed gripper stays closed while its object is in hand
+    # In hand: touched by both fingers, or its grasp site within this of the TCP (a hand jerked
+    # by exploration loses finger contact for a step without losing the object).
+    hold_radius: float = 0.02
     # Also report each arm's share of the reward, info["group_reward"] (N, 2): its own terms plus half
     # of the scene's (PPO's per-arm credit, ppo.credit: per_arm). Sums to the reward.
     group_rewards: bool = False
@@ -53,7 +56,7 @@ class CoffeeConfig:
     # Unsafe arm pose: elbow (joint 4) within this of straight, its singular configuration, or a
     # fingertip centre point below the table top.
     elbow_singularity_margin: float = 0.05
-    drop_grace_steps: int = 10  # insert/stir: an object out of its gripper this long has been dropped
+    drop_grace_steps: int = 10  # insert/stir: an object out of hand (hold_radius) this long has been dropped
     # Rewards (rewards.py; table in docs/tasks.md): reward = sum of w_<term> * term. Terms are
     # unweighted and penalties non-negative, so rewards carry positive and penalties negative
     # weights; any finite number is accepted (0 switches a term off, a flipped sign inverts it).

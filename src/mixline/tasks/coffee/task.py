@@ -132,14 +132,19 @@ class CoffeeTask(Task):
 
     def _gripper_ready(self, st: CoffeeState) -> torch.Tensor:
         """(N, 2) auto gripper: close when the pads are around the object; with `auto_hold`, a
-        gripper that is closed stays closed while both fingers hold the object (a grasped object
-        that shifts in the hand would otherwise fail `around` and be let go). Contact alone never
+        gripper that is closed stays closed while its object is in hand (a grasped object that
+        shifts in the hand would otherwise fail `around` and be let go). Contact alone never
         closes an open gripper."""
         ready = rewards.around(st) >= 1.5
         if not self.cfg.auto_hold:
             return ready
         closed = self.targets[:, self.finger_cols].view(-1, 2, 2).amax(-1) == 0.0
-        return ready | (closed & st.held)
+        return ready | (closed & self.in_hand(st))
+
+    def in_hand(self, st: CoffeeState) -> torch.Tensor:
+        """(N, 2) each object held by both fingers or still within `hold_radius` of its TCP."""
+        near = torch.linalg.vector_norm(st.grasp_pos - st.grip_pos, dim=-1) < self.cfg.hold_radius
+        return st.held | near
 
     def load_state_dict(self, d: dict) -> None:
         super().load_state_dict(d)
@@ -165,7 +170,7 @@ class CoffeeTask(Task):
         if c.stage != "grasp_lift":
             # Once the objects should be in hand, letting go for a moment is a drop too.
             must_hold = self.progress.stage_reached >= 1 if c.stage == "full" else True
-            self.unheld = torch.where(must_hold & ~st.held.all(1), self.unheld + 1, 0)
+            self.unheld = torch.where(must_hold & ~self.in_hand(st).all(1), self.unheld + 1, 0)
             dropped |= self.unheld > c.drop_grace_steps
         return {
             "dropped": dropped,
