@@ -216,6 +216,15 @@ def test_insert_terms_grow_over_and_into_the_cup(st, cfg):
     total = [f(cfg.w_insert_depth * R.insert_depth(s, cfg) + cfg.w_insert_approach * R.insert_approach(s, cfg))
              for s in (with_tip(st, (0.0, 0.0, z)) for z in (top, top - 0.01, H, H - 0.02, H - 0.04))]
     assert increasing(total)
+    # The cup tilted past upright_deg: the tip in the cup earns no depth (success would not count).
+    inside = with_tip(st, (0.0, 0.0, H - 0.03))
+    a = math.radians(cfg.upright_deg + 5)
+    tilt = torch.tensor([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]], dtype=torch.float64)
+    rot = st.obj_rot.clone()
+    rot[:, 1] = tilt @ rot[:, 1]
+    tilted = with_tip(st.replace(obj_rot=rot, cup_up=rot[:, 1, :, 2]), (0.0, 0.0, H - 0.03))  # same tip, cup frame
+    assert torch.allclose(tilted.tip_local, inside.tip_local)
+    assert f(R.insert_depth(inside, cfg)) > 0.5 and f(R.insert_depth(tilted, cfg)) == 0
     assert f(R.insert_depth(with_tip(st, (0.05, 0.0, H - 0.03)), cfg)) == 0  # beside the cup
     assert f(R.insert_depth(with_tip(st, (0.0, 0.0, -0.02)), cfg)) == 0  # under it
     rot = st.obj_rot.clone()

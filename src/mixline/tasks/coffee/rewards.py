@@ -214,14 +214,16 @@ def insert_align(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
 
 def insert_depth(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     """Descent of the tip from the entry point (insert_entry_height above the rim) to
-    insert_target_depth below the rim, as a fraction, while radially inside the inner wall and
-    above the cup's floor (not under the cup). Starting at the entry point, where insert_approach
-    peaks, it outweighs approach's loss all the way down (a term that starts at the rim leaves a
-    dip between entry and rim in which PPO hovered: measured, docs/RESULTS.md)."""
+    insert_target_depth below the rim, as a fraction, while radially inside the inner wall, above
+    the cup's floor (not under the cup) and with the cup upright as success needs (< upright_deg).
+    Starting at the entry point, where insert_approach peaks, it outweighs approach's loss all the
+    way down (counting from the rim left a dip in which PPO hovered); without the upright gate PPO
+    tilted the cup 20-40 degrees to get the spoon in (docs/RESULTS.md)."""
     p = st.tip_local
-    inside = (_radial(st) < scene.CUP_INNER_R) & (p[:, 2] > 2 * scene.CUP_BOTTOM_HALF)
+    ok = ((_radial(st) < scene.CUP_INNER_R) & (p[:, 2] > 2 * scene.CUP_BOTTOM_HALF)
+          & success.cup_upright(st, cfg.upright_deg))
     top = scene.CUP_HEIGHT + cfg.insert_entry_height
-    return inside * ((top - p[:, 2]) / (cfg.insert_entry_height + cfg.insert_target_depth)).clamp(0, 1)
+    return ok * ((top - p[:, 2]) / (cfg.insert_entry_height + cfg.insert_target_depth)).clamp(0, 1)
 
 
 def cup_upright(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
