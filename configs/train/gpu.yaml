@@ -1,7 +1,7 @@
-# Thousands of envs on one GPU (needs the MuJoCo Warp backend, issue 6): reference-sized batches.
+# Thousands of envs on one GPU (MuJoCo Warp backend: pip install "mixline[gpu]"): reference-sized batches.
 coffee_env: &coffee_env {gripper: auto, truncate_on_success: true}  # coffee tasks' env keys
 defaults:
-  run: {num_envs: 4096, max_iterations: 5000, checkpoint_every: 50, stop_success: 0.95}
+  run: {num_envs: 4096, max_iterations: 5000, checkpoint_every: 50, stop_success: 0.95, device: cuda}
   ppo: {horizon: 16, epochs: 8, minibatches: 8}
 tasks:
   coffee/grasp_lift:

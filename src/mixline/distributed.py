@@ -33,13 +33,21 @@ def is_main() -> bool:
     return rank() == 0
 
 
-def init_from_env(device: str = "cpu") -> bool:
+def init_from_env() -> bool:
     """Join the process group torchrun describes in the environment; False when not launched so."""
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or dist.is_initialized():
         return enabled()
-    backend = "nccl" if device.startswith("cuda") and torch.cuda.is_available() else "gloo"
+    # One group for both kinds of tensor: NCCL for CUDA ones, gloo for CPU ones.
+    backend = "cpu:gloo,cuda:nccl" if torch.cuda.is_available() else "gloo"
     dist.init_process_group(backend)
     return True
+
+
+def local_device(device: str) -> str:
+    """This rank's device: under torchrun "cuda" means the GPU of LOCAL_RANK on this node."""
+    if device == "cuda" and enabled():
+        return f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    return device
 
 
 def broadcast_module(module: torch.nn.Module) -> None:

@@ -34,6 +34,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--export", default=None, help="write policy.pt (TorchScript) and policy.onnx to this folder")
     p.add_argument("--video", default=None, help="record env 0's first episode to this .mp4/.gif")
     p.add_argument("--threads", type=int, default=0, help="physics threads (0 = all cores)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda[:K] (MuJoCo Warp) or warp-cpu")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
@@ -67,7 +68,7 @@ def run(args) -> int:
         env_kw.pop("state_bank", None)
     elif not env_kw.get("state_bank"):
         raise ConfigError(f"{task} starts from a state bank: pass --state-bank FILE")
-    env = make_env(task, num_envs=args.num_envs, seed=args.seed, **env_kw)
+    env = make_env(task, num_envs=args.num_envs, seed=args.seed, device=args.device, **env_kw)
     try:
         actor = loaded.actor(env, args.wait_rule)
     except ConfigError:

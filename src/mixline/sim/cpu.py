@@ -200,6 +200,10 @@ class CpuBackend:
         for k, v in self._np.items():
             v[...] = snap[k]
 
+    def world_data(self, env_id: int) -> mujoco.MjData:
+        """World `env_id` itself (rendering, debugging; do not step it)."""
+        return self.datas[int(env_id)]
+
     def close(self) -> None:
         self._pool.close()
 

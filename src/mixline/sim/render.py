@@ -1,4 +1,4 @@
-"""Offscreen RGB frames of one world of a `BatchedEnv` (CPU backend), via `mujoco.Renderer`.
+"""Offscreen RGB frames of one world of a `BatchedEnv` (any backend), via `mujoco.Renderer`.
 
 GL backend: MuJoCo reads MUJOCO_GL once, inside `import mujoco`, and with MUJOCO_GL unset it picks
 GLFW, which needs a display. Setting MUJOCO_GL=egl before that import is not safe as a default:
@@ -42,12 +42,12 @@ class Renderer:
     def render(self, env, env_id: int = 0, camera: str = "front", width: int = 640,
                height: int = 480) -> np.ndarray:
         """RGB frame (height, width, 3) uint8 of world `env_id` of `env` seen from `camera`."""
-        datas = getattr(env.backend, "datas", None)
-        if datas is None:
-            raise RenderUnavailable(f"rendering needs the CPU backend (got {type(env.backend).__name__})")
-        if not 0 <= env_id < len(datas):
-            raise IndexError(f"env_id {env_id} out of range [0, {len(datas)})")
-        return self.render_data(env.backend.model, datas[env_id], camera, width, height)
+        world = getattr(env.backend, "world_data", None)
+        if world is None:
+            raise RenderUnavailable(f"the {type(env.backend).__name__} backend cannot hand out a world to render")
+        if not 0 <= env_id < env.backend.num_envs:
+            raise IndexError(f"env_id {env_id} out of range [0, {env.backend.num_envs})")
+        return self.render_data(env.backend.model, world(env_id), camera, width, height)
 
     def render_data(self, model: mujoco.MjModel, data: mujoco.MjData, camera: str = "front",
                     width: int = 640, height: int = 480) -> np.ndarray:

@@ -82,4 +82,4 @@ class LoadedPolicy:
 
     def actor(self, env, rule: str = "auto") -> PolicyActor:
         check_policy_fits(env, self.policy, env.name or self.task)
-        return PolicyActor(env, self.policy, self.wait(env, rule))
+        return PolicyActor(env, self.policy.to(env.device), self.wait(env, rule))

@@ -30,6 +30,9 @@ class RunConfig:
     checkpoint_every: int = 25  # iterations
     stop_success: float = 0.0  # stop once the rolling task success reaches this (final wait phase; 0 = off)
     success_window: int = 200  # finished episodes in the rolling success rate
+    # "cpu" (MuJoCo C on threads), "cuda[:K]" (MuJoCo Warp; under torchrun "cuda" = each rank's
+    # local GPU) or "warp-cpu" (MuJoCo Warp on its CPU device, for checks)
+    device: str = "cpu"
 
     def validate(self) -> None:
         require(self.num_envs >= 1, f"config key 'run.num_envs' must be >= 1, got {self.num_envs}")

@@ -29,7 +29,8 @@ def make_train_env(cfg: TrainConfig, num_envs: int | None = None, seed: int | No
     from mixline.envs.registry import make_env
     env_kw = {**cfg.env, "group_rewards": True} if cfg.ppo.credit == "per_arm" else cfg.env
     return make_env(cfg.task, num_envs=num_envs or cfg.run.num_envs,
-                    seed=cfg.run.seed + distributed.rank() if seed is None else seed, **env_kw)
+                    seed=cfg.run.seed + distributed.rank() if seed is None else seed,
+                    device=distributed.local_device(cfg.run.device), **env_kw)
 
 
 class OnPolicyRunner:
