@@ -304,7 +304,9 @@ TERMS: dict[str, Term] = {
 STAGE_TERMS = (
     ("distance", "reach", "rotation", "around", "grasp_pose", "finger", "lift"),
     ("held", "insert_approach", "insert_xy", "insert_align", "insert_depth", "cup_upright"),
-    ("held", "stir_inside", "stir_progress", "stir_force", "cup_still", "cup_upright"),
+    # insert_depth again: stir_inside alone is a step with no slope back, and PPO pulled the spoon
+    # out of the cup within the first 100 iterations (docs/RESULTS.md)
+    ("held", "insert_depth", "stir_inside", "stir_progress", "stir_force", "cup_still", "cup_upright"),
 )
 COMMON_TERMS = ("action", "collision", "fall", "cup_tilt")
 
