@@ -82,7 +82,7 @@ class CoffeeConfig:
     w_insert_depth: float = 4.0
     w_cup_upright: float = 1.0
     w_stir_inside: float = 2.0  # stage 3
-    w_stir_progress: float = 20.0
+    w_stir_progress: float = 60.0  # 20 left PPO holding the spoon still in the cup (docs/RESULTS.md)
     w_stir_force: float = -1.0
     w_cup_still: float = -5.0
     w_action: float = -0.01  # every stage
