@@ -143,6 +143,38 @@ def test_offline_cli_trains_exports_and_refuses_bad_input(tmp_path, capsys):
     assert "batch_size" in capsys.readouterr().err
 
 
+def test_torchrun_two_cpu_ranks_train_offline_on_shards_in_sync(tmp_path):
+    """2 ranks with gloo: each samples its own shard, gradients are averaged, networks stay equal."""
+    import subprocess
+    import sys
+    path = _dataset(tmp_path / "d", episodes=2, length=10)
+    run = tmp_path / "ddp"
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           "-m", "mixline", "offline", "--dataset", str(path), "--preset", "smoke", "--run-dir",
+                           str(run), "--quiet", "--set", "run.updates=6", "--set", "run.log_every=3"],
+                          capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summaries = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
+    assert len(summaries) == 1 and summaries[0]["world_size"] == 2 and summaries[0]["ranks_in_sync"] is True
+    hist = [json.loads(x) for x in (run / "history.jsonl").read_text().splitlines()]
+    assert [h["update"] for h in hist] == [3, 6]  # one writer
+
+
+def test_offline_shards_split_the_dataset_between_ranks(tmp_path, monkeypatch):
+    from mixline import distributed
+    path = _dataset(tmp_path / "d", episodes=2, length=10)
+    sections = {"cql": {"hidden": [16], "batch_size": 64, "num_actions": 2}}
+    shards = []
+    for rank in (0, 1):
+        monkeypatch.setattr(distributed, "rank", lambda r=rank: r)
+        monkeypatch.setattr(distributed, "world_size", lambda: 2)
+        r = OfflineRunner(build_offline(str(path), sections), tmp_path / f"r{rank}", writer=False)
+        obs = r.batch()["observations"]
+        shards.append({tuple(o.tolist()) for o in r.data["observations"][r.shard]})
+        assert {tuple(o.tolist()) for o in obs} <= shards[-1]
+    assert not shards[0] & shards[1] and len(shards[0]) + len(shards[1]) == 20
+
+
 def test_eval_runs_an_offline_policy_on_its_datasets_task(tmp_path, capsys):
     from mixline.cli import main
     ds = tmp_path / "ds"

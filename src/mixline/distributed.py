@@ -52,10 +52,25 @@ def local_device(device: str) -> str:
 
 def broadcast_module(module: torch.nn.Module) -> None:
     """Rank 0's parameters and buffers on every rank."""
+    broadcast_tensors(list(module.parameters()) + list(module.buffers()))
+
+
+def broadcast_tensors(tensors) -> None:
+    """Rank 0's values of these tensors (e.g. learnable temperatures) on every rank."""
+    if enabled():
+        for t in tensors:
+            dist.broadcast(t.data, src=0)
+
+
+def in_sync(tensors) -> bool:
+    """Whether every rank holds the same values of these tensors (always True in one process)."""
     if not enabled():
-        return
-    for t in list(module.parameters()) + list(module.buffers()):
-        dist.broadcast(t.data, src=0)
+        return True
+    flat = torch.cat([t.detach().reshape(-1).double() for t in tensors])
+    lo, hi = flat.clone(), flat.clone()
+    dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+    dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+    return bool(torch.equal(lo, hi))
 
 
 def average_gradients(params) -> None:

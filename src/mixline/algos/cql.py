@@ -24,6 +24,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from mixline import distributed
 from mixline.algos.networks import mlp
 from mixline.algos.normalizer import RunningNorm
 from mixline.config import require
@@ -166,9 +167,17 @@ class CQL:
                 self.log_alpha_prime.copy_(d["log_alpha_prime"])
 
     # -- update -----------------------------------------------------------------------------
+    def parameters(self) -> list[torch.Tensor]:
+        """Every learned tensor (networks, target networks, temperatures): what ranks must agree on."""
+        mods = [self.actor] + ([self.critic, self.critic_target] if self.cfg.algo == "cql" else [])
+        ps = [t for m in mods for t in list(m.parameters()) + list(m.buffers())]
+        return ps + ([self.log_alpha, self.log_alpha_prime] if self.cfg.algo == "cql" else [])
+
     def _step(self, opt, loss, params) -> None:
+        params = list(params)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        distributed.average_gradients(params)  # torchrun: data-parallel over dataset shards
         if self.cfg.max_grad_norm > 0:
             nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
         opt.step()

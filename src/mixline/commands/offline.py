@@ -31,8 +31,13 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
+    from mixline import distributed
     from mixline.train.export import export_onnx, export_torchscript
     from mixline.train.offline import OfflineConfig, OfflineRunner, load_offline, make_offline_config
+
+    distributed.init_from_env()  # torchrun: data-parallel over dataset shards (CPU: gloo)
+    if not distributed.is_main():
+        args.quiet = True
 
     def log(msg):
         if not args.quiet:
@@ -76,15 +81,18 @@ def run(args) -> int:
 
     try:
         reason = runner.train(progress)
+        in_sync = runner.ranks_in_sync()
     finally:
         if bar is not None:
             bar.close()
         runner.close()
+    if not distributed.is_main():
+        return 130 if reason == "interrupted" else 0
     ts = export_torchscript(runner.algo.actor, run_dir / "policy.pt")
     onnx = export_onnx(runner.algo.actor, run_dir / "policy.onnx")
     result = {"run_dir": str(run_dir), "algo": cfg.cql.algo, "stop": reason, "updates": runner.steps,
               "wall_clock_s": round(runner.elapsed_s, 1), "dataset": cfg.dataset,
               "last": runner.history[-1] if runner.history else {}, "policy": str(ts),
-              "onnx": str(onnx) if onnx else None}
+              "onnx": str(onnx) if onnx else None, "world_size": distributed.world_size(), "ranks_in_sync": in_sync}
     print(json.dumps(result, indent=None if not args.json else 2))
     return 130 if reason == "interrupted" else 0

@@ -6,6 +6,11 @@ sets the observation normalizer from the dataset's statistics, draws minibatches
 generator, logs fixed metric names to history.jsonl and TensorBoard, and writes atomic checkpoints
 with the whole state (networks, optimizers, temperatures, RNGs, history) so `--resume` continues
 exactly. SIGINT/SIGTERM finish the update, save and stop.
+
+Under torchrun each rank draws its minibatches from its own shard of the dataset (transitions
+rank, rank + K, ...) with its own generator; the networks and temperatures start from rank 0's,
+gradients are averaged before clipping, so every rank takes the same steps; rank 0 logs and
+checkpoints. The effective batch is K x cql.batch_size.
 """
 from __future__ import annotations
 
@@ -17,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from mixline import distributed
 from mixline.algos.cql import CQL, CQLConfig
 from mixline.config import ConfigError, apply_overrides, require
 from mixline.train import checkpoint
@@ -95,7 +101,12 @@ class OfflineRunner:
         torch.manual_seed(cfg.run.seed)
         self.algo = CQL(cfg.cql, self.obs_dim, self.action_dim)
         self.algo.actor.obs_norm.update(self.data["observations"])  # dataset statistics, fixed from here
-        self.generator = torch.Generator().manual_seed(cfg.run.seed + 1)
+        rank, k = distributed.rank(), distributed.world_size()
+        distributed.broadcast_tensors(self.algo.parameters())
+        if k > 1:  # each rank its own sampled actions
+            torch.manual_seed(cfg.run.seed + 7919 * rank)
+        self.shard = torch.arange(rank, self.size, k)
+        self.generator = torch.Generator().manual_seed(cfg.run.seed + 1 + 7919 * rank)
         self.elapsed_s = 0.0
         self.history: list[dict] = []
         self.runlog = RunLog(self.run_dir, tensorboard=writer)
@@ -121,11 +132,16 @@ class OfflineRunner:
         checkpoint.set_rng_state(d["rng"])
         self.elapsed_s, self.history = d["elapsed_s"], list(d["history"])
 
-    def save(self) -> Path:
+    def save(self) -> Path | None:
+        if not distributed.is_main():  # rank 0 writes; the others hold the same networks
+            return None
         return checkpoint.save_raw(self.run_dir / "checkpoints" / "latest.pt", self.state_dict())
 
+    def ranks_in_sync(self) -> bool:
+        return distributed.in_sync(self.algo.parameters())
+
     def batch(self) -> dict[str, torch.Tensor]:
-        idx = torch.randint(self.size, (self.cfg.cql.batch_size,), generator=self.generator)
+        idx = self.shard[torch.randint(len(self.shard), (self.cfg.cql.batch_size,), generator=self.generator)]
         return {k: v[idx] for k, v in self.data.items()}
 
     def done_reason(self) -> str | None:
@@ -140,15 +156,17 @@ class OfflineRunner:
         rec = {"update": self.steps, "elapsed_s": round(self.elapsed_s, 3),
                **{k: v / n for k, v in sums.items()}, "perf/updates_per_s": n / dt if dt > 0 else 0.0}
         self.history.append(rec)
-        self.runlog.append(rec, step=self.steps, purge_step=self.steps, skip="update")
+        if distributed.is_main():
+            self.runlog.append(rec, step=self.steps, purge_step=self.steps, skip="update")
         return rec
 
     def train(self, progress=None) -> str:
-        self.runlog.start(self.cfg.to_dict(), self.history)
+        if distributed.is_main():
+            self.runlog.start(self.cfg.to_dict(), self.history)
         torch.set_num_threads(self.cfg.run.threads or torch.get_num_threads())
         sums: dict[str, float] = {}
         n, t_log = 0, time.perf_counter()
-        reason = self.done_reason()
+        reason = distributed.broadcast_object(self.done_reason())
         with stop_on_signals() as stop:
             try:
                 while reason is None:
@@ -165,7 +183,8 @@ class OfflineRunner:
                             progress(rec)
                     if self.steps % self.cfg.run.checkpoint_every == 0:
                         self.save()
-                    reason = "interrupted" if stop["signal"] is not None else self.done_reason()
+                    interrupted = distributed.any_rank(stop["signal"] is not None)
+                    reason = "interrupted" if interrupted else distributed.broadcast_object(self.done_reason())
             except KeyboardInterrupt:  # a second SIGINT: the last periodic checkpoint stands
                 return "interrupted"
             finally:

@@ -268,13 +268,7 @@ class OnPolicyRunner:
 
     def ranks_in_sync(self) -> bool:
         """Whether every rank holds the same parameters (always True in one process)."""
-        if not distributed.enabled():
-            return True
-        flat = torch.cat([p.detach().reshape(-1).double() for p in self.model.parameters()])
-        lo, hi = flat.clone(), flat.clone()
-        torch.distributed.all_reduce(lo, op=torch.distributed.ReduceOp.MIN)
-        torch.distributed.all_reduce(hi, op=torch.distributed.ReduceOp.MAX)
-        return bool(torch.equal(lo, hi))
+        return distributed.in_sync(self.model.parameters())
 
     def close(self) -> None:
         self.runlog.close()
