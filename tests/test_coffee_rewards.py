@@ -255,17 +255,22 @@ def test_held_counts_objects_in_both_fingers(st):
     assert f(R.held(st.replace(finger_contact=c))) == 1
 
 
-def stir_sweep(st, cfg, angles, radius=0.015):
+def stir_sweep(st, cfg, angles, radius=0.015, streaks=None, out_at=()):
+    """Progress per step of a tip swept through `angles` inside the cup (outside, beyond the wall,
+    at the steps in `out_at`); the stir_streak values go to `streaks`."""
     held = st.replace(finger_contact=torch.ones(1, 2, 2, dtype=torch.bool))
     prog, out = success.Progress(1, "cpu"), []
-    for a in angles:
-        s = with_tip(held, (radius * math.cos(a), radius * math.sin(a), 0.04))
+    for k, a in enumerate(angles):
+        r = 0.05 if k in out_at else radius
+        s = with_tip(held, (r * math.cos(a), r * math.sin(a), 0.04))
         stirring = success.inserted(s, cfg.insert_depth, cfg.upright_deg)
         kept, swept = stirring & prog.was_stirring, prog.stir_angle.abs()
-        prog.stir(s, stirring)
-        ctx = {"stir_delta": torch.where(kept, prog.stir_angle.abs() - swept, 0.0)}
+        turns = prog.stir(s, stirring)
+        ctx = {"stir_delta": torch.where(kept, prog.stir_angle.abs() - swept, 0.0), "stir_turns": turns}
         out.append(f(R.stir_progress(s, cfg, ctx)))
-        assert f(R.stir_inside(s, cfg)) == 1.0
+        if streaks is not None:
+            streaks.append(f(R.stir_streak(s, cfg, ctx)))
+        assert f(R.stir_inside(s, cfg)) == (0.0 if k in out_at else 1.0)
     return out
 
 
@@ -278,6 +283,18 @@ def test_stir_progress_pays_either_direction_but_not_back_and_forth(st, cfg):
     wobble = stir_sweep(st, cfg, [0, step, 2 * step, step, 0])
     assert sum(wobble) == pytest.approx(0, abs=1e-9) and wobble[3] < 0
     assert f(R.stir_progress(st, cfg, {})) == 0
+
+
+def test_stir_streak_pays_the_unbroken_turns_and_restarts_after_a_break(st, cfg):
+    step = 2 * math.pi / 60
+    streak, broken = [], []
+    stir_sweep(st, cfg, [k * step for k in range(75)], streaks=streak)
+    assert increasing(streak[:61]) and streak[30] == pytest.approx(0.5 / cfg.stir_turns) and streak[-1] == 1.0
+    progress = stir_sweep(st, cfg, [k * step for k in range(40)], streaks=broken, out_at={20})
+    assert broken[19] == pytest.approx(19 / 60 / cfg.stir_turns) and broken[20] == broken[21] == 0
+    assert broken[39] == pytest.approx(18 / 60 / cfg.stir_turns)  # counting again from the step after
+    assert progress[22] > 0  # stir_progress pays the broken stir all the same
+    assert f(R.stir_streak(st, cfg, {})) == 0
 
 
 def test_stir_force_and_cup_still_penalties(st, cfg):

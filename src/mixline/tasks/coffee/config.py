@@ -84,6 +84,7 @@ class CoffeeConfig:
     w_stir_inside: float = 2.0  # stage 3
     w_stir_progress: float = 60.0  # 20 left PPO holding the spoon still in the cup (docs/RESULTS.md)
     w_stir_force: float = -1.0
+    w_stir_streak: float = 4.0
     w_cup_still: float = -5.0
     w_action: float = -0.01  # every stage
     w_collision: float = -1.0

@@ -246,6 +246,17 @@ def stir_progress(st: CoffeeState, cfg, ctx) -> torch.Tensor:
     return (_radial(st) * delta / cfg.control_dt).clamp(-STIR_SPEED_CLIP, STIR_SPEED_CLIP)
 
 
+def stir_streak(st: CoffeeState, cfg, ctx) -> torch.Tensor:
+    """Turns swept without a break, what success counts, as a fraction of stir_turns (up to 1): a
+    stir broken by a hard push or by leaving the cup starts again from 0, and so does this pay.
+    stir_progress alone pays a broken stir as well as an unbroken one (measured: PPO stirred at
+    the expert's speed with 0.3% success, docs/RESULTS.md)."""
+    turns = ctx.get("stir_turns") if ctx else None
+    if turns is None:
+        return torch.zeros(st.tip_local.shape[0], dtype=st.tip_local.dtype, device=st.tip_local.device)
+    return (turns / cfg.stir_turns).clamp(0, 1)
+
+
 def stir_force(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     """Spoon-cup contact force above stir_max_force, in multiples of it (clipped at 5)."""
     return ((st.spoon_cup_force - cfg.stir_max_force).clamp_min(0) / cfg.stir_max_force).clamp(
@@ -297,7 +308,7 @@ TERMS: dict[str, Term] = {
     "held": Term(held, 0, 2), "insert_approach": Term(insert_approach, 0, 1), "insert_xy": Term(insert_xy, 0, 1), "insert_align": Term(insert_align, 0, 1),
     "insert_depth": Term(insert_depth, 0, 1), "cup_upright": Term(cup_upright, 0, 1),
     "stir_inside": Term(stir_inside, 0, 1), "stir_progress": Term(stir_progress, -STIR_SPEED_CLIP, STIR_SPEED_CLIP),
-    "stir_force": Term(stir_force, 0, FORCE_EXCESS_CLIP), "cup_still": Term(cup_still, 0, CUP_SPEED_CLIP),
+    "stir_streak": Term(stir_streak, 0, 1), "stir_force": Term(stir_force, 0, FORCE_EXCESS_CLIP), "cup_still": Term(cup_still, 0, CUP_SPEED_CLIP),
     "action": Term(action, 0, 18), "collision": Term(collision, 0, 5), "fall": Term(fall, 0, 1),
     "cup_tilt": Term(cup_tilt, 0, math.pi),
 }
@@ -306,7 +317,7 @@ STAGE_TERMS = (
     ("held", "insert_approach", "insert_xy", "insert_align", "insert_depth", "cup_upright"),
     # insert_depth again: stir_inside alone is a step with no slope back, and PPO pulled the spoon
     # out of the cup within the first 100 iterations (docs/RESULTS.md)
-    ("held", "insert_depth", "stir_inside", "stir_progress", "stir_force", "cup_still", "cup_upright"),
+    ("held", "insert_depth", "stir_inside", "stir_progress", "stir_streak", "stir_force", "cup_still", "cup_upright"),
 )
 COMMON_TERMS = ("action", "collision", "fall", "cup_tilt")
 

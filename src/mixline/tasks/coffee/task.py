@@ -216,6 +216,7 @@ class CoffeeTask(Task):
             kept, swept = stirring & prog.was_stirring, prog.stir_angle.abs()
             extras["stir_turns"] = prog.stir(st, stirring)
             ctx["stir_delta"] = torch.where(kept, prog.stir_angle.abs() - swept, 0.0)
+            ctx["stir_turns"] = extras["stir_turns"]
             done = torch.where(stage == 2, extras["stir_turns"] >= c.stir_turns, held_long)
         reward_stage = torch.where(prog.stage_reached >= 3, 3, stage) if full else stage
         terms, per_arm = rewards.stage_rewards(st, c, reward_stage, ctx, stages=sorted(need), offset=full,
