@@ -275,7 +275,7 @@ def stir_sweep(st, cfg, angles, radius=0.015, streaks=None, out_at=()):
 
 
 def test_stir_progress_pays_either_direction_but_not_back_and_forth(st, cfg):
-    step = 2 * math.pi / 60
+    step = 2 * math.pi / 300  # 1.9 cm/s at 1.5 cm: below the clip
     fwd = stir_sweep(st, cfg, [k * step for k in range(20)])
     back = stir_sweep(st, cfg, [-k * step for k in range(20)])
     assert fwd[0] == 0 and min(fwd[1:]) > 0 and fwd[1:] == pytest.approx(back[1:])
@@ -283,6 +283,8 @@ def test_stir_progress_pays_either_direction_but_not_back_and_forth(st, cfg):
     wobble = stir_sweep(st, cfg, [0, step, 2 * step, step, 0])
     assert sum(wobble) == pytest.approx(0, abs=1e-9) and wobble[3] < 0
     assert f(R.stir_progress(st, cfg, {})) == 0
+    fast = stir_sweep(st, cfg, [k * 2 * math.pi / 30 for k in range(3)])  # 19 cm/s: clipped
+    assert fast[1] == pytest.approx(R.STIR_SPEED_CLIP)
 
 
 def test_stir_streak_pays_the_unbroken_turns_and_restarts_after_a_break(st, cfg):

@@ -31,7 +31,10 @@ AROUND_MARGIN = 0.002  # pads may sit this far inside the object's surface (cont
 PAD_HALF_X, PAD_HALF_Z = 0.009, 0.012  # pad face half-size across and along the approach (franka.py)
 NEAR = 0.02  # the finger term's full scale applies within this TCP-to-grasp-site distance
 FAR_SCALE = 0.1  # ... and a tenth of it outside (the reference jumps ×100; see docs/tasks.md)
-STIR_SPEED_CLIP = 0.3  # m/s: tangential tip speed counted by stir_progress
+# m/s: tangential tip speed counted by stir_progress; ~1.5x the expert's stir (1 cm circle, 2 s per
+# turn). At 0.3, PPO stirred ever faster (8 cm/s) and broke the stir on pushes and lost finger
+# contact (docs/RESULTS.md); faster than this pays nothing more.
+STIR_SPEED_CLIP = 0.05
 CUP_SPEED_CLIP = 1.0  # m/s
 FORCE_EXCESS_CLIP = 5.0  # multiples of stir_max_force
 
