@@ -25,8 +25,12 @@ INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
 
 def import_warp():
     try:
-        import mujoco_warp
         import warp
+        # Its banner and module-load lines would land in stdout (--json): warnings only.
+        warp.config.quiet = True
+        if hasattr(warp, "LOG_WARNING"):  # warp >= 1.12 logs by level
+            warp.config.log_level = warp.LOG_WARNING
+        import mujoco_warp
     except ImportError as err:
         raise ImportError("the GPU backend needs MuJoCo Warp: pip install 'mixline[gpu]' "
                           f"(mujoco-warp and warp-lang); {err}") from err
@@ -63,7 +67,6 @@ class WarpBackend:
             raise ValueError(f"substeps must be positive, got {substeps}")
         wp, mjw = import_warp()
         self._wp, self._mjw = wp, mjw
-        wp.config.quiet = True
         wp.init()
         self.device = torch.device(device)
         self._wp_device = wp.device_from_torch(self.device)
