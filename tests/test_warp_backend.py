@@ -121,3 +121,17 @@ def test_coffee_env_runs_on_warp_with_the_same_task_code():
     assert obs.shape == (2, 74) and torch.isfinite(obs).all() and torch.isfinite(rew).all()
     with pytest.raises(mixline.ConfigError, match="env.sim"):
         mixline.make_env("coffee/grasp_lift", num_envs=2, device="warp-cpu", sim={"contacts": 3})
+
+
+def test_eval_on_warp_prints_clean_json(capsys):
+    """Warp's banner and module-load lines must not land in stdout next to --json."""
+    import json
+
+    from mixline.cli import main
+    from pathlib import Path
+    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "grasp_lift" / "policy_checkpoint.pt"
+    assert main(["eval", str(ckpt), "--episodes", "2", "--num-envs", "2",
+                 "--device", "warp-cpu" if DEVICE == "cpu" else DEVICE, "--set", "env.episode_length=5",
+                 "--json", "--quiet"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["episodes"] == 2 and out["env_config"]["episode_length"] == 5
