@@ -113,6 +113,11 @@ def broadcast_object(obj):
     return box[0]
 
 
+def agreed_stop(signalled: bool, reason: str | None) -> str | None:
+    """The stop every rank takes: "interrupted" if any rank was signalled, else rank 0's `reason`."""
+    return "interrupted" if any_rank(signalled) else broadcast_object(reason)
+
+
 def any_rank(flag: bool) -> bool:
     """True on every rank if it is True on any rank (e.g. a stop signal)."""
     if not enabled():

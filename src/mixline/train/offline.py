@@ -183,8 +183,7 @@ class OfflineRunner:
                             progress(rec)
                     if self.steps % self.cfg.run.checkpoint_every == 0:
                         self.save()
-                    interrupted = distributed.any_rank(stop["signal"] is not None)
-                    reason = "interrupted" if interrupted else distributed.broadcast_object(self.done_reason())
+                    reason = distributed.agreed_stop(stop["signal"] is not None, self.done_reason())
             except KeyboardInterrupt:  # a second SIGINT: the last periodic checkpoint stands
                 return "interrupted"
             finally:

@@ -256,8 +256,7 @@ class OnPolicyRunner:
                         progress(rec)
                     if self.iteration % self.cfg.run.checkpoint_every == 0:
                         self.save()
-                    interrupted = distributed.any_rank(stop["signal"] is not None)
-                    reason = "interrupted" if interrupted else distributed.broadcast_object(self.done_reason())
+                    reason = distributed.agreed_stop(stop["signal"] is not None, self.done_reason())
             except KeyboardInterrupt:
                 # mid-iteration state cannot be resumed exactly: the last periodic checkpoint stands
                 return "interrupted"

@@ -62,10 +62,6 @@ def _once(st: CoffeeState, key: str, fn):
     return cache[key]
 
 
-def _grip_distance(st: CoffeeState) -> torch.Tensor:
-    return _once(st, "grip_distance", lambda s: torch.linalg.vector_norm(s.grip_pos - s.grasp_pos, dim=-1))
-
-
 def _unit(v: torch.Tensor) -> torch.Tensor:
     return v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-9)
 
@@ -73,7 +69,7 @@ def _unit(v: torch.Tensor) -> torch.Tensor:
 # -- stage 1: grasp and lift -------------------------------------------------------------------
 def distance(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     """(1/(1+d²))², doubled inside 6 cm, doubled again inside 2 cm for the spoon (reference)."""
-    d = _grip_distance(st)  # (N, 2): arm i to object i
+    d = st.grip_distance  # (N, 2): arm i to object i
     r = (1.0 / (1.0 + d**2)) ** 2
     r = torch.where(d < 0.06, 2 * r, r)
     r[:, 0] = torch.where(d[:, 0] < 0.02, 2 * r[:, 0], r[:, 0])
@@ -84,7 +80,7 @@ def reach(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     """1 - tanh(d / reach_scale) per arm: a slope over the whole approach. The reference kernel
     above is flat between the home pose (TCP 11-16 cm from the grasp sites) and its 6 cm step
     (0.95 vs 0.99), so alone it gives PPO nothing to climb there."""
-    return 1.0 - torch.tanh(_grip_distance(st) / cfg.reach_scale)
+    return 1.0 - torch.tanh(st.grip_distance / cfg.reach_scale)
 
 
 def target_grip_rot(st: CoffeeState) -> torch.Tensor:
@@ -121,7 +117,7 @@ def grasp_pose(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     tgt, cur = target_grip_rot(st), st.grip_rot
     cos_z = (cur[..., 2] * tgt[..., 2]).sum(-1).clamp(-1.0, 1.0)
     cos_y = (cur[..., 1] * tgt[..., 1]).sum(-1).abs().clamp(max=1.0)
-    e = _grip_distance(st) + cfg.grasp_pose_lever * (torch.acos(cos_z) + torch.acos(cos_y))
+    e = st.grip_distance + cfg.grasp_pose_lever * (torch.acos(cos_z) + torch.acos(cos_y))
     return 1.0 - torch.tanh(e / cfg.grasp_pose_scale)
 
 
@@ -175,7 +171,7 @@ def finger(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     c, half = _once(st, "pads", _pads_in_object)
     gap = (c[..., 0, 0] - c[..., 1, 0]).abs()
     closed = ((2 * FINGER_MAX - gap) / (2 * FINGER_MAX - 2 * half[:, 0])).clamp(0, 1)
-    near = _grip_distance(st) < NEAR
+    near = st.grip_distance < NEAR
     scale = torch.where(near, 1.0, FAR_SCALE)
     return closed * scale * (around(st) >= 1.5)
 

@@ -24,6 +24,7 @@ class CoffeeState:
     (N, 2, 3, 3) TCP frame (columns x, y = finger axis, z = approach); pad_pos (N, 2, 2, 3) inner
     face centre of [arm][left, right] pad; grasp_pos (N, 2, 3) grasp sites of spoon, cup; obj_pos,
     obj_quat (w, x, y, z), obj_rot (spoon x = long axis to the tip, cup z = up), obj_lin_vel;
+    grip_distance (N, 2) TCP to grasp site;
     obj_height (N, 2) above the rest height; spoon_tip, cup_rim (N, 3); finger_contact (N, 2, 2)
     bool and finger_force (N, 2, 2) newtons per [arm][left, right] finger with its own object;
     arm_table_force, arm_other_object_force (N, 2); arm_arm_force, spoon_cup_force (N,).
@@ -46,6 +47,8 @@ class CoffeeState:
     grip_rot = cached_property(lambda s: s._frame[:, 0:2])
     pad_pos = cached_property(lambda s: s._site_pos[:, 2:6].unflatten(1, (2, 2)))
     grasp_pos = cached_property(lambda s: s._site_pos[:, 6:8])
+    # (N, 2) arm i's TCP to object i's grasp site: reach terms and the in-hand test share it
+    grip_distance = cached_property(lambda s: torch.linalg.vector_norm(s.grip_pos - s.grasp_pos, dim=-1))
     _obj = cached_property(lambda s: s._b.qpos[:, s._r.obj_qpos])  # (N, 2, 7)
     obj_pos = cached_property(lambda s: s._obj[..., :3])
     obj_quat = cached_property(lambda s: s._obj[..., 3:])

@@ -143,8 +143,7 @@ class CoffeeTask(Task):
 
     def in_hand(self, st: CoffeeState) -> torch.Tensor:
         """(N, 2) each object held by both fingers or still within `hold_radius` of its TCP."""
-        near = torch.linalg.vector_norm(st.grasp_pos - st.grip_pos, dim=-1) < self.cfg.hold_radius
-        return st.held | near
+        return st.held | (st.grip_distance < self.cfg.hold_radius)
 
     def load_state_dict(self, d: dict) -> None:
         super().load_state_dict(d)
