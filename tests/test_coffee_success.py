@@ -1,5 +1,6 @@
 """Stage-1 success and failure predicates on states that should and should not count."""
 import dataclasses
+from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
@@ -255,3 +256,18 @@ def test_truncate_on_success_ends_the_episode_without_terminating(monkeypatch):
     env.close()
     with pytest.raises(mixline.config.ConfigError, match="exclude each other"):
         mixline.make_env("coffee/grasp_lift", 1, terminate_on_success=True, truncate_on_success=True)
+
+
+INSERT_BANK = str(Path(__file__).resolve().parents[1] / "checkpoints/insert/start_states_eval.npz")  # stage-1 success states (objects lifted in hand)
+
+
+@pytest.mark.parametrize("stage_reached, expect", [(0, True), (1, False), (2, False)])
+def test_full_task_subgoal_is_stage_ones_only(stage_reached, expect):
+    # The wait rule's per-arm sub-goal (object lifted and held) belongs to grasp_lift: once the full
+    # task moves on it must read False, or a chained policy's wait rule freezes an arm mid-insert.
+    env = mixline.make_env("coffee/full", num_envs=3, seed=1, state_bank=INSERT_BANK, gripper="auto", auto_hold=True)
+    env.reset(1)
+    env.task.progress.stage_reached[:] = stage_reached
+    _, _, _, _, info = env.step(torch.zeros(3, env.action_dim))
+    assert info["grasp_lift_now"].all()  # the objects are lifted and held in every case
+    assert bool(info["subgoal"].all()) is expect and bool(info["subgoal"].any()) is expect

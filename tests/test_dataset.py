@@ -118,8 +118,10 @@ def test_stage_chain_hands_each_env_to_its_stage_policy():
 
 def test_collect_command_writes_a_minari_dataset(tmp_path, capsys):
     import json
+    from pathlib import Path
 
     from mixline.cli import main
+    ROOT = Path(__file__).resolve().parents[1]
     out = tmp_path / "ds"
     rc = main(["collect", "--source", "expert", "--episodes", "4", "--num-envs", "2", "--seed", "1", "--out", str(out),
                "--set", "env.episode_length=30", "--threads", "1", "--json", "--quiet"])
@@ -156,3 +158,22 @@ def test_collect_chains_trained_policies_mixed_with_the_expert(tmp_path, capsys)
     meta = dataset_meta(open_dataset(out))
     assert meta["sources"] == ["policy:grasp_lift", "policy:insert", "policy:stir", "expert"]
     assert meta["env_config"]["gripper"] == "auto"  # the policies' training config
+
+
+def test_shipped_stage_policies_chained_solve_the_full_task(tmp_path):
+    # Regression for the whole chain: stage k+1's shipped policy takes over at stage k's success.
+    import json
+    from pathlib import Path
+
+    from mixline.cli import main
+    ROOT = Path(__file__).resolve().parents[1]
+    out = tmp_path / "ds"
+    pols = [x for s in ("grasp_lift", "insert", "stir") for x in ("--policy", f"{s}={ROOT}/checkpoints/{s}/policy_checkpoint.pt")]
+    assert main(["collect", "--source", "policies", *pols, "--episodes", "8", "--num-envs", "8", "--seed", "5",
+                 "--out", str(out), "--json", "--quiet", "--threads", "1"]) == 0
+    meta = json.loads((out / "data" / "metadata.json").read_text())
+    assert meta["total_episodes"] == 8
+    from mixline.data.dataset import load_flat
+    flat = load_flat(out)
+    finished = flat["success"][np.r_[np.flatnonzero(np.diff(flat["episode"])), len(flat["episode"]) - 1]]
+    assert finished.sum() >= 6, f"chained shipped policies solved only {finished.sum()}/8 episodes"

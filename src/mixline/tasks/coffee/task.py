@@ -199,9 +199,12 @@ class CoffeeTask(Task):
         extras = {}
         now = torch.zeros(n, dtype=torch.bool, device=self.device)
         if 0 in need:
-            # per arm: its own object held and lifted (the wait rule's sub-goal)
-            extras["subgoal"] = success.arm_lifted_and_held(st, c.lift_height) & ~failure[:, None]
-            extras["grasp_lift_now"] = extras["subgoal"].all(1)
+            # per arm: its own object held and lifted (the wait rule's sub-goal). Only while stage 1
+            # is worked on: later stages lower the objects on purpose, and a stale sub-goal would
+            # freeze an arm under the wait rule of a chained policy.
+            lifted = success.arm_lifted_and_held(st, c.lift_height) & ~failure[:, None]
+            extras["grasp_lift_now"] = lifted.all(1)
+            extras["subgoal"] = lifted & (stage == 0)[:, None]
             now = torch.where(stage == 0, extras["grasp_lift_now"], now)
         if need & {1, 2}:
             extras["insert_now"] = success.inserted(st, c.insert_depth, c.upright_deg) & ~failure
