@@ -76,9 +76,9 @@ def test_cql_pushes_dataset_actions_above_unseen_ones():
     for _ in range(300):
         stats = algo.update(b)
     with torch.no_grad():
-        q_data = torch.min(*algo.critic(b["observations"], b["actions"]))
+        q_data = algo.critic(b["observations"], b["actions"]).min(0).values
         rand = torch.rand(64, 16, 2) * 2 - 1
-        q_rand = torch.min(*algo.critic(b["observations"], rand)).mean(1)
+        q_rand = algo.critic(b["observations"], rand).min(0).values.mean(1)
     assert (q_data > q_rand).float().mean() > 0.9  # conservative: unseen actions are valued lower
     assert math.isfinite(stats["loss/bellman"]) and stats["cql/gap"] > 0
 
@@ -187,3 +187,38 @@ def test_eval_runs_an_offline_policy_on_its_datasets_task(tmp_path, capsys):
     r = json.loads(capsys.readouterr().out)
     assert r["task"] == "coffee/full" and r["policy_kind"] == "offline" and r["episodes"] == 2
     assert r["episode_length"] == 12 and r["trained_iterations"] == 20 and r["wait_phase"] is None
+
+
+def test_conservative_gap_matches_a_hand_computed_value():
+    from mixline.algos.cql import conservative_gap
+    # one critic, two states, three sampled actions each (temperature 1, then 2)
+    q = torch.tensor([[[1.0, 2.0, 0.5], [0.0, -1.0, 3.0]]])
+    logd = torch.tensor([[math.log(0.5), -1.0, 0.0], [0.0, 0.0, -2.0]])
+    q_data = torch.tensor([[1.5, 2.0]])
+    s1 = math.log(math.exp(1.0 - math.log(0.5)) + math.exp(3.0) + math.exp(0.5)) - 1.5
+    s2 = math.log(math.exp(0.0) + math.exp(-1.0) + math.exp(5.0)) - 2.0
+    assert conservative_gap(q, logd, q_data, 1.0).item() == pytest.approx((s1 + s2) / 2, abs=1e-5)
+    t2 = 2 * math.log(math.exp((1.0 - math.log(0.5)) / 2) + math.exp(1.5) + math.exp(0.25)) - 1.5
+    t2b = 2 * math.log(math.exp(0.0) + math.exp(-0.5) + math.exp(2.5)) - 2.0
+    assert conservative_gap(q, logd, q_data, 2.0).item() == pytest.approx((t2 + t2b) / 2, abs=1e-5)
+
+
+def test_critic_ensemble_equals_its_members_run_one_by_one():
+    from mixline.algos.cql import QEnsemble
+    from mixline.algos.normalizer import RunningNorm
+    torch.manual_seed(0)
+    q = QEnsemble(3, 2, [8, 4], "elu", RunningNorm(3), n=3)
+    obs, act = torch.randn(5, 3), torch.rand(5, 7, 2) * 2 - 1  # 7 sampled actions per state
+    out = q(obs, act)
+    assert out.shape == (3, 5, 7)
+    x = torch.cat([q.obs_norm(obs).unsqueeze(1).expand(-1, 7, -1), act], -1)
+    layers = [m for m in q.net if hasattr(m, "weight")]
+    for k in range(3):
+        w_first = torch.cat([q.w_obs[k], q.w_act[k]], 0)  # the split first layer is one linear map
+        h = torch.nn.functional.elu(x @ w_first + q.b_first[k])
+        for i, lin in enumerate(layers):
+            h = h @ lin.weight[k] + lin.bias[k]
+            h = torch.nn.functional.elu(h) if i < len(layers) - 1 else h
+        assert torch.allclose(out[k], h.squeeze(-1), atol=1e-5)
+    assert torch.allclose(q(obs, act[:, 0]), out[:, :, 0], atol=1e-6)  # one action per state
+    assert not torch.allclose(out[0], out[1])  # members are initialized independently

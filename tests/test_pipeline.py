@@ -41,3 +41,30 @@ def test_smoke_run_produces_every_artifact_and_resumes(tmp_path, monkeypatch, ca
     assert "[1_train_grasp_lift] done earlier (cached)" in again and "[4_collect] done earlier (cached)" in again
     assert "[3_train_stir] ..." in again and "[7_eval_cql] ..." in again
     assert (out / "report.md").is_file()
+
+
+def test_run_with_given_stage_policies_skips_their_training(tmp_path, monkeypatch, capsys):
+    # The shipped stage policies stand in for stage training; the chain (c) then solves the task.
+    from pathlib import Path
+    shipped = Path(__file__).resolve().parents[1] / "checkpoints"
+    monkeypatch.chdir(tmp_path)
+    recipe = tmp_path / "given.yaml"
+    recipe.write_text("train_preset: smoke\ncollect_episodes: 8\nnum_envs: 8\noffline_preset: smoke\n"
+                      "eval_episodes: 8\nbaseline: false\nvideo: false\n")
+    out = tmp_path / "run"
+    assert main(["run", "--preset", str(recipe), "--out", str(out), "--stage-policies", str(shipped)]) == 0
+    steps = set(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["steps"])
+    assert not any("_bank_for_" in s for s in steps) and "7_eval_chain" in steps
+    for k, s in enumerate(("grasp_lift", "insert", "stir")):
+        r = json.loads((out / "steps" / f"{k + 1}_train_{s}.json").read_text())
+        assert r["stop"] == "given" and r["env_steps"] > 0 and not (out / "train" / s).exists()
+    chain = json.loads((out / "steps" / "7_eval_chain.json").read_text())
+    assert chain["successes"] >= 6, chain["successes"]
+    assert "given: `" in (out / "report.md").read_text()
+
+
+def test_stage_policies_folder_without_policies_is_a_clear_error(tmp_path):
+    from mixline.config import ConfigError
+    from mixline.pipeline import Pipeline, RunRecipe
+    with pytest.raises(ConfigError, match="no <stage>/policy_checkpoint.pt"):
+        Pipeline(RunRecipe(stage_policies=str(tmp_path)), tmp_path / "run").run()

@@ -16,7 +16,12 @@ tasks:
   # Stages 2 and 3 keep their objects in hand (the latch) and give each arm its own credit.
   coffee/insert: {ppo: {credit: per_arm}, env: {<<: *coffee_env, auto_hold: true}, wait: {phases: []}}
   coffee/stir: {ppo: {credit: per_arm}, env: {<<: *coffee_env, auto_hold: true}, wait: {phases: []}}
-  coffee/full: {env: *coffee_env, wait: {phases: []}}
+  # The whole task with stage 1's env settings, so (d) learns the same task the chained stage
+  # policies, the dataset and the offline policies are evaluated on.
+  coffee/full:
+    ppo: {credit: per_arm}
+    env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true}
+    wait: {phases: []}
   # Gymnasium locomotion (issue 7): 1M env steps = 489 iterations of 64 x 32. A first setting, not
   # yet measured against the CleanRL/SB3 figures (docs/RESULTS.md).
   locomotion/ant: &locomotion

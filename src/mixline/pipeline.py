@@ -8,6 +8,9 @@ cut off continues from its last checkpoint with --resume). The steps call the sa
 would (`mixline train/eval/collect/offline`), with the arguments of a run preset
 (configs/run/<preset>.yaml).
 
+With `stage_policies` (e.g. the shipped `checkpoints/`), the stages found there are taken as given
+and not trained; the rest of the recipe is unchanged.
+
 When a stage policy yields fewer success states than `min_bank_rows` for the next stage's start
 bank, the bank is built by the scripted expert instead and the report says so: a later stage can
 still be trained and measured, but the chain is then not Mixline's as a whole.
@@ -49,6 +52,9 @@ class RunRecipe:
     baseline: bool = True  # (d) PPO on coffee/full from scratch with the stages' env-step budget
     video: bool = True
     seed: int = 0
+    # Folder with trained stage policies (<dir>/<stage>/policy_checkpoint.pt or a run folder per stage,
+    # e.g. the shipped `checkpoints`): those stages are taken as given instead of trained.
+    stage_policies: str = ""
 
     @classmethod
     def load(cls, preset: str) -> RunRecipe:
@@ -121,15 +127,41 @@ class Pipeline:
         out["path"] = str(bank)
         return out
 
+    def given_policies(self) -> dict[str, Path]:
+        """Stage -> policy checkpoint of the stages taken from `stage_policies`."""
+        if not self.r.stage_policies:
+            return {}
+        root, out = Path(self.r.stage_policies), {}
+        for s in STAGES:
+            for cand in (root / s / "policy_checkpoint.pt", root / s / "checkpoints" / "latest.pt"):
+                if cand.is_file():
+                    out[s] = cand
+                    break
+        if not out:
+            raise ConfigError(f"stage_policies {root}: no <stage>/policy_checkpoint.pt or <stage>/checkpoints/"
+                              f"latest.pt for any of {STAGES}")
+        return out
+
+    def _given(self, stage: str, path: Path) -> dict:
+        from mixline.train.actor import LoadedPolicy
+        lp = LoadedPolicy(path)
+        if lp.task != f"coffee/{stage}":
+            raise ConfigError(f"stage_policies: {path} was trained on {lp.task}, not coffee/{stage}")
+        return {"given": str(path), "iterations": lp.iteration, "env_steps": lp.env_steps, "stop": "given"}
+
     # -- the recipe -------------------------------------------------------------------------
     def run(self) -> dict:
         r, out = self.r, self.out
         self._banks: dict[str, Path] = {}
-        train_dirs = {s: out / "train" / s for s in STAGES}
+        given = self.given_policies()
+        train_dirs = {s: given.get(s, out / "train" / s) for s in STAGES}
         for k, stage in enumerate(STAGES):
+            if stage in given:
+                self.step(f"{k + 1}_train_{stage}", lambda s=stage: self._given(s, given[s]))
+                continue
             extra = ["--set", f"env.state_bank={self._banks[stage]}"] if stage in self._banks else []
             self.step(f"{k + 1}_train_{stage}", lambda s=stage, e=extra: self._train(f"coffee/{s}", train_dirs[s], e))
-            if k + 1 < len(STAGES):
+            if k + 1 < len(STAGES) and STAGES[k + 1] not in given:
                 nxt = STAGES[k + 1]
                 bank = out / "banks" / f"{nxt}_start.npz"
                 res = self.step(f"{k + 1}_bank_for_{nxt}", lambda s=stage, b=bank: self._bank(s, train_dirs[s], b))

@@ -3,16 +3,19 @@ datasets. Read top to bottom: networks, config, one update.
 
 - Actor: tanh-squashed Gaussian, log-std clamped to [-5, 2], with the observation normalizer
   (dataset statistics) inside, so the exported policy takes raw observations.
-- Critics: twin Q on (normalized obs, action) with Polyak-averaged targets; deterministic backup
-  r + γ(1 - terminal)·min Q'(s', a'), a' ~ π(s') (no entropy in the target; CORL's default).
+- Critics: `num_critics` Q-networks (twin by default) as one batched ensemble, with Polyak-averaged
+  targets; deterministic backup r + γ(1 - terminal)·min Q'(s', a'), a' ~ π(s') (no entropy in the
+  target; CORL's default).
   Time-outs are not terminals.
 - CQL(H), importance sampled: logsumexp over `num_actions` uniform random actions (minus their
-  log-density), `num_actions` policy actions at s and at s' (minus log π), all evaluated at s, minus
-  Q(s, a_data): the gap each critic is pushed down by, weighted by α′·min_q_weight. With the
+  log-density), `num_actions` policy actions at s and at s' (minus log π), all evaluated at s in one
+  ensemble call, minus Q(s, a_data): the gap each critic is pushed down by, weighted by α′·min_q_weight. With the
   Lagrange form α′ is learned by dual ascent so that the gap settles at `target_gap`.
 - SAC entropy temperature α learned toward target entropy −action_dim.
 - `bc_steps`: the first updates train the actor by log-likelihood of the dataset actions (warm start).
 - Behaviour cloning (`algo: bc`): the same actor, trained by log-likelihood only.
+- `update` returns detached 0-dim tensors: no host-device sync per update; the runner reads them
+  once per log interval.
 """
 from __future__ import annotations
 
@@ -25,7 +28,7 @@ import torch
 from torch import nn
 
 from mixline import distributed
-from mixline.algos.networks import mlp
+from mixline.algos.networks import ACTIVATIONS, mlp
 from mixline.algos.normalizer import RunningNorm
 from mixline.config import require
 
@@ -69,26 +72,70 @@ def _squashed_log_prob(u, mu, log_std):
     return gauss - (2 * (math.log(2) - u - nn.functional.softplus(-2 * u))).sum(-1)
 
 
-class TwinQ(nn.Module):
-    def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], activation: str, obs_norm: RunningNorm):
-        super().__init__()
-        self.obs_norm = obs_norm  # shared with the actor (dataset statistics, fixed)
-        self.q1 = mlp([obs_dim + action_dim, *hidden], activation, 1)
-        self.q2 = mlp([obs_dim + action_dim, *hidden], activation, 1)
+class EnsembleLinear(nn.Module):
+    """`n` independent linear layers applied as one batched matmul: (n, M, in) -> (n, M, out)."""
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Q-values (...,) of raw obs (..., O) and actions (..., A) (obs broadcast over sampled actions)."""
-        x = self.obs_norm(obs)
-        if actions.dim() == x.dim() + 1:
-            x = x.unsqueeze(-2).expand(*actions.shape[:-1], -1)
-        xa = torch.cat([x, actions], -1)
-        return self.q1(xa).squeeze(-1), self.q2(xa).squeeze(-1)
+    def __init__(self, n: int, d_in: int, d_out: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(d_in)  # nn.Linear's default init, per member
+        self.weight = nn.Parameter(torch.empty(n, d_in, d_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(n, 1, d_out).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class QEnsemble(nn.Module):
+    """`n` Q-networks on (normalized obs, action) as one batched MLP: every critic evaluates every
+    (state, action) pair of a call in the same matmuls, with no Python loop over critics. The first
+    layer is split into its observation and action columns (the same linear map on [obs, action]),
+    so a state's observation part is computed once for all the actions sampled at it."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], activation: str, obs_norm: RunningNorm,
+                 n: int = 2):
+        super().__init__()
+        self.n = n
+        self.obs_norm = obs_norm  # shared with the actor (dataset statistics, fixed)
+        first = EnsembleLinear(n, obs_dim + action_dim, hidden[0])  # split below, initialized as one layer
+        self.w_obs = nn.Parameter(first.weight.data[:, :obs_dim].clone())
+        self.w_act = nn.Parameter(first.weight.data[:, obs_dim:].clone())
+        self.b_first = first.bias
+        self.act = ACTIVATIONS[activation]()
+        layers: list[nn.Module] = []
+        for a, b in zip(hidden[:-1], hidden[1:]):
+            layers += [EnsembleLinear(n, a, b), ACTIVATIONS[activation]()]
+        self.net = nn.Sequential(*layers, EnsembleLinear(n, hidden[-1], 1))
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Q-values (n, B) of raw obs (B, O) and actions (B, A), or (n, B, K) of K sampled actions
+        per state (B, K, A)."""
+        x = self.obs_norm(obs).unsqueeze(0).expand(self.n, -1, -1)
+        h_obs = torch.baddbmm(self.b_first, x, self.w_obs)  # (n, B, H)
+        sampled = actions.dim() == obs.dim() + 1
+        acts = actions.reshape(1, -1, actions.shape[-1]).expand(self.n, -1, -1)
+        h_act = torch.bmm(acts, self.w_act)  # (n, B*K, H)
+        if sampled:
+            h = h_obs.unsqueeze(2) + h_act.view(self.n, *actions.shape[:-1], -1)  # (n, B, K, H)
+        else:
+            h = h_obs + h_act
+        out = self.net(self.act(h).reshape(self.n, -1, h.shape[-1]))
+        return out.view(self.n, *actions.shape[:-1])
+
+
+def conservative_gap(q_sampled: torch.Tensor, log_density: torch.Tensor, q_data: torch.Tensor,
+                     temperature: float) -> torch.Tensor:
+    """CQL(H)'s importance-sampled regularizer per critic: mean over states of
+    T·logsumexp_k((Q(s, a_k) - log p(a_k)) / T) - Q(s, a_data). q_sampled (E, B, K), log_density
+    (B, K) of the proposal each a_k came from, q_data (E, B) -> (E,)."""
+    lse = torch.logsumexp((q_sampled - log_density) / temperature, -1) * temperature
+    return (lse - q_data).mean(-1)
 
 
 @dataclass(frozen=True)
 class CQLConfig:
     algo: Literal["cql", "bc"] = "cql"
     hidden: tuple[int, ...] = (256, 128, 64)  # REFERENCE §2 (SAC)
+    num_critics: int = 2
     activation: Literal["elu", "relu", "tanh", "silu"] = "elu"
     batch_size: int = 1024
     gamma: float = 0.99
@@ -108,6 +155,7 @@ class CQLConfig:
     max_grad_norm: float = 0.0  # 0 = no clipping
 
     def validate(self) -> None:
+        require(self.num_critics >= 2, f"config key 'cql.num_critics' must be >= 2, got {self.num_critics}")
         for key in ("batch_size", "num_actions"):
             require(getattr(self, key) >= 1, f"config key 'cql.{key}' must be >= 1, got {getattr(self, key)}")
         for key in ("actor_lr", "critic_lr", "alpha_lr", "alpha_prime_lr", "init_alpha", "temperature",
@@ -132,11 +180,10 @@ class CQL:
         self.steps = 0
         if cfg.algo == "bc":
             return
-        self.critic = TwinQ(obs_dim, action_dim, h, cfg.activation, self.actor.obs_norm)
+        self.critic = QEnsemble(obs_dim, action_dim, h, cfg.activation, self.actor.obs_norm, cfg.num_critics)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.critic_target.obs_norm = self.actor.obs_norm  # one normalizer for all networks
-        critic_params = list(self.critic.q1.parameters()) + list(self.critic.q2.parameters())
-        self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
         self.log_alpha_prime = torch.zeros((), requires_grad=True)
@@ -182,46 +229,43 @@ class CQL:
             nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
         opt.step()
 
-    def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
+    def update(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         self.steps += 1
         if self.cfg.algo == "bc":
             loss = -self.actor.log_prob(b["observations"], b["actions"]).mean()
             self._step(self.actor_opt, loss, self.actor.parameters())
-            return {"loss/actor": loss.item()}
+            return {"loss/actor": loss.detach()}
         cfg = self.cfg
         obs, act, nxt = b["observations"], b["actions"], b["next_observations"]
         reward = b["rewards"] * cfg.reward_scale
         alpha = self.log_alpha.exp().detach()
+        n, bsz = cfg.num_actions, obs.shape[0]
 
-        # actor and temperature
+        # actor and temperature; the CQL policy actions at s are drawn here too (one actor pass)
         pi, logp = self.actor.sample(obs)
         if self.steps <= cfg.bc_steps:
             actor_loss = (alpha * logp - self.actor.log_prob(obs, act)).mean()
         else:
-            actor_loss = (alpha * logp - torch.min(*self.critic(obs, pi))).mean()
+            actor_loss = (alpha * logp - self.critic(obs, pi).min(0).values).mean()
         self._step(self.actor_opt, actor_loss, self.actor.parameters())
         alpha_loss = -(self.log_alpha * (logp.detach() - self.action_dim)).mean()  # target entropy -A
         self._step(self.alpha_opt, alpha_loss, [self.log_alpha])
 
-        # critics: Bellman error
-        with torch.no_grad():
-            a2, _ = self.actor.sample(nxt)
-            target = reward + cfg.gamma * (1.0 - b["terminals"].float()) * torch.min(*self.critic_target(nxt, a2))
-        q1, q2 = self.critic(obs, act)
-        bellman = 0.5 * ((q1 - target) ** 2).mean() + 0.5 * ((q2 - target) ** 2).mean()
-
-        # CQL(H) gap, importance sampled
-        n, bsz = cfg.num_actions, obs.shape[0]
-        rand = torch.rand((bsz, n, self.action_dim)) * 2 - 1
+        # critics: Bellman error; a' for the backup and the CQL actions at s' from one pass at s'
         with torch.no_grad():
             a_cur, logp_cur = self.actor.sample(obs, n)
-            a_nxt, logp_nxt = self.actor.sample(nxt, n)
-        uniform_logp = self.action_dim * math.log(0.5)
-        gaps = []
-        for q_data, q_rand, q_cur, q_nxt in zip((q1, q2), *[self.critic(obs, a) for a in (rand, a_cur, a_nxt)]):
-            cat = torch.cat([q_rand - uniform_logp, q_nxt - logp_nxt, q_cur - logp_cur], 1)
-            gaps.append((torch.logsumexp(cat / cfg.temperature, 1) * cfg.temperature - q_data).mean())
-        gap = torch.stack(gaps)  # (2,) one per critic
+            a_nxt, logp_nxt = self.actor.sample(nxt, n + 1)
+            a2, a_nxt, logp_nxt = a_nxt[:, 0], a_nxt[:, 1:], logp_nxt[:, 1:]
+            q_next = self.critic_target(nxt, a2).min(0).values
+            target = reward + cfg.gamma * (1.0 - b["terminals"].float()) * q_next
+        q_data = self.critic(obs, act)  # (E, B)
+        bellman = 0.5 * ((q_data - target) ** 2).mean(1).sum()
+
+        # CQL(H) gap, importance sampled: all 3n sampled actions of every state in one call
+        rand = torch.rand((bsz, n, self.action_dim)) * 2 - 1
+        uniform_logp = torch.full((bsz, n), self.action_dim * math.log(0.5))
+        q_sampled = self.critic(obs, torch.cat([rand, a_nxt, a_cur], 1))  # (E, B, 3n)
+        gap = conservative_gap(q_sampled, torch.cat([uniform_logp, logp_nxt, logp_cur], 1), q_data, cfg.temperature)
         if cfg.lagrange:
             alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)
             cql = (alpha_prime.detach() * cfg.min_q_weight * (gap - cfg.target_gap)).sum()
@@ -234,9 +278,8 @@ class CQL:
 
         # targets
         with torch.no_grad():
-            for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
-                tp.lerp_(p, cfg.tau)
-        return {"loss/actor": actor_loss.item(), "loss/bellman": bellman.item(), "loss/cql": cql.item(),
-                "cql/gap": gap.mean().item(), "cql/alpha_prime": alpha_prime.item(), "sac/alpha": alpha.item(),
-                "q/data_mean": q1.mean().item(), "q/target_mean": target.mean().item(),
-                "sac/entropy": -logp.mean().item()}
+            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
+        stats = {"loss/actor": actor_loss, "loss/bellman": bellman, "loss/cql": cql, "cql/gap": gap.mean(),
+                 "cql/alpha_prime": alpha_prime, "sac/alpha": alpha, "q/data_mean": q_data[0].mean(),
+                 "q/target_mean": target.mean(), "sac/entropy": -logp.mean()}
+        return {k: v.detach() for k, v in stats.items()}

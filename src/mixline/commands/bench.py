@@ -1,4 +1,5 @@
-"""`mixline bench env`: env steps/s against the raw MuJoCo bound on the same worlds, and thread scaling."""
+"""`mixline bench env|ppo|soak|cql`: env throughput against raw MuJoCo, the PPO learner, the soak test,
+and offline (CQL/BC) update speed."""
 from __future__ import annotations
 
 import argparse
@@ -67,6 +68,21 @@ def add_parser(subparsers) -> None:
     s.add_argument("--json", action="store_true")
     s.add_argument("--out", default=None)
     s.add_argument("--quiet", action="store_true")
+    c = targets.add_parser(
+        "cql", help="offline (CQL, BC) gradient updates/s on a synthetic coffee-shaped batch",
+        description="Times CQL and BC updates with an offline preset's networks and batch size on synthetic "
+                    "74-observation / 18-action transitions, at each torch thread count (medians of repeats).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    c.add_argument("--preset", default="cpu", help="configs/offline preset")
+    c.add_argument("--set", dest="sets", action="append", default=[], metavar="cql.KEY=VALUE")
+    c.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts")
+    c.add_argument("--seconds", type=float, default=5.0, help="timed seconds per measurement")
+    c.add_argument("--warmup", type=int, default=5, help="untimed updates first")
+    c.add_argument("--repeats", type=int, default=3)
+    c.add_argument("--algos", default="cql,bc", help="comma-separated: cql, bc")
+    c.add_argument("--json", action="store_true")
+    c.add_argument("--out", default=None)
+    c.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
 
 
@@ -91,6 +107,8 @@ def run(args) -> int:
         return _run_ppo(args, log)
     if args.bench_target == "soak":
         return _run_soak(args, log)
+    if args.bench_target == "cql":
+        return _run_cql(args, log)
     if args.bench_target != "env":  # argparse restricts the choices; kept for direct callers
         raise ConfigError(f"unknown bench target '{args.bench_target}'")
     from mixline.bench.env_throughput import BenchConfig, format_table, run_benchmark
@@ -121,6 +139,18 @@ def _run_ppo(args, log) -> int:
                      f"{100 * t['learn_fraction']:.1f}%, other {100 * t['other_fraction']:.1f}%, "
                      f"{t['env_steps_per_s']:.0f} env steps/s")
     return _emit(args, r, "\n".join(lines))
+
+
+def _run_cql(args, log) -> int:
+    algos = tuple(a.strip() for a in args.algos.split(",") if a.strip())
+    if not algos or set(algos) - {"cql", "bc"}:
+        raise ConfigError(f"--algos takes cql and/or bc, got {args.algos!r}")
+    if args.seconds <= 0 or args.repeats < 1 or args.warmup < 0 or any(t < 1 for t in args.threads):
+        raise ConfigError("--seconds must be > 0, --repeats and --threads >= 1, --warmup >= 0")
+    from mixline.bench.cql_update import format_table, run_benchmark
+
+    r = run_benchmark(args.preset, args.sets, args.threads, args.seconds, args.warmup, args.repeats, algos, log)
+    return _emit(args, r, format_table(r))
 
 
 def _run_soak(args, log) -> int:

@@ -18,13 +18,19 @@ def add_parser(subparsers) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--preset", default="cpu", help="configs/run/<preset>.yaml (smoke, cpu, gpu) or a YAML path")
     p.add_argument("--out", default=None, help="output folder (default: runs/mixline-<preset>)")
+    p.add_argument("--stage-policies", default=None, metavar="DIR",
+                   help="take the stage policies found in DIR/<stage>/ (e.g. the shipped checkpoints) instead of "
+                        "training them")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     from mixline.pipeline import Pipeline, RunRecipe
+    import dataclasses
     recipe = RunRecipe.load(args.preset)
+    if args.stage_policies:
+        recipe = dataclasses.replace(recipe, stage_policies=args.stage_policies)
     out = args.out or f"runs/mixline-{args.preset.split('/')[-1].removesuffix('.yaml')}"
 
     def log(msg):

@@ -54,7 +54,8 @@ def write_report(pipe) -> Path:
     for k, s in enumerate(stage_dirs):
         t = res.get(f"{k + 1}_train_{s}", {})
         bank = res.get(f"{k}_bank_for_{s}", {}) if k else {}
-        src = f"{bank.get('source')} ({bank.get('policy_rows')} rows from the policy)" if bank else "home pose"
+        src = (f"{bank.get('source')} ({bank.get('policy_rows')} rows from the policy)" if bank else
+               f"given: `{t['given']}`" if t.get("given") else "home pose" if not k else "")
         lines.append(f"| {s} | {t.get('iterations')} | {t.get('env_steps')} | {t.get('wall_clock_s')} | "
                      f"{t.get('stop')} | {src} |")
     fallbacks = [b for k, b in res.items() if "_bank_for_" in k and b.get("source") != "policy"]

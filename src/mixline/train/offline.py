@@ -31,7 +31,7 @@ from mixline.train.runlog import RunLog, stop_on_signals
 
 OFFLINE_PRESETS = PRESET_DIR.parent / "offline"
 SECTIONS = ("run", "cql")
-FORMAT = "mixline-offline-v1"
+FORMAT = "mixline-offline-v2"  # v2: the critics as one batched ensemble
 BATCH_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
 
 
@@ -154,7 +154,7 @@ class OfflineRunner:
 
     def _record(self, sums: dict, n: int, dt: float) -> dict:
         rec = {"update": self.steps, "elapsed_s": round(self.elapsed_s, 3),
-               **{k: v / n for k, v in sums.items()}, "perf/updates_per_s": n / dt if dt > 0 else 0.0}
+               **{k: float(v) / n for k, v in sums.items()}, "perf/updates_per_s": n / dt if dt > 0 else 0.0}
         self.history.append(rec)
         if distributed.is_main():
             self.runlog.append(rec, step=self.steps, purge_step=self.steps, skip="update")
@@ -164,7 +164,7 @@ class OfflineRunner:
         if distributed.is_main():
             self.runlog.start(self.cfg.to_dict(), self.history)
         torch.set_num_threads(self.cfg.run.threads or torch.get_num_threads())
-        sums: dict[str, float] = {}
+        sums: dict[str, torch.Tensor] = {}  # summed on the device; read once per log interval
         n, t_log = 0, time.perf_counter()
         reason = distributed.broadcast_object(self.done_reason())
         with stop_on_signals() as stop:
@@ -174,7 +174,7 @@ class OfflineRunner:
                     stats = self.algo.update(self.batch())
                     self.elapsed_s += time.perf_counter() - t0
                     for k, v in stats.items():
-                        sums[k] = sums.get(k, 0.0) + v
+                        sums[k] = sums[k] + v if k in sums else v
                     n += 1
                     if self.steps % self.cfg.run.log_every == 0:
                         rec = self._record(sums, n, time.perf_counter() - t_log)
@@ -201,8 +201,11 @@ def load_offline(path) -> dict:
     if p.is_dir():
         p = p / "checkpoints" / "latest.pt"
     ckpt = checkpoint.load_raw(p)
-    if ckpt.get("format") != FORMAT:
-        raise ConfigError(f"{p} is not a mixline offline checkpoint (format {FORMAT})")
+    fmt = ckpt.get("format")
+    if fmt != FORMAT:
+        older = isinstance(fmt, str) and fmt.startswith("mixline-offline-")
+        raise ConfigError(f"{p} is a mixline offline checkpoint of format {fmt}; this version reads {FORMAT} "
+                          "(train it again)" if older else f"{p} is not a mixline offline checkpoint (format {FORMAT})")
     return ckpt
 
 

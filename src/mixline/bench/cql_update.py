@@ -1,0 +1,78 @@
+"""CQL (and BC) gradient updates per second on a synthetic batch shaped like coffee/full
+transitions (74 observations, 18 actions), with an offline preset's network and batch sizes.
+
+Each measurement runs `warmup` untimed updates, then updates for `seconds` wall-clock, reading no
+result on the host until the end (as the offline runner does between log intervals); repeated and
+reported as medians, at each torch thread count."""
+from __future__ import annotations
+
+import statistics
+import time
+
+import torch
+
+from mixline.algos.cql import CQL
+from mixline.bench.env_throughput import machine_info
+from mixline.train.offline import make_offline_config
+
+OBS_DIM, ACTION_DIM = 74, 18  # coffee tasks
+
+
+def synthetic_data(size: int, seed: int) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {"observations": torch.randn(size, OBS_DIM, generator=g),
+            "actions": torch.rand(size, ACTION_DIM, generator=g) * 2 - 1,
+            "rewards": torch.randn(size, generator=g),
+            "next_observations": torch.randn(size, OBS_DIM, generator=g),
+            "terminals": torch.rand(size, generator=g) < 0.01}
+
+
+def time_updates(cql_cfg, threads: int, seconds: float, warmup: int, repeats: int, seed: int = 0) -> dict:
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    data = synthetic_data(16 * cql_cfg.batch_size, seed)
+    algo = CQL(cql_cfg, OBS_DIM, ACTION_DIM)
+    algo.actor.obs_norm.update(data["observations"])
+    g = torch.Generator().manual_seed(seed + 1)
+
+    def batch():
+        idx = torch.randint(len(data["actions"]), (cql_cfg.batch_size,), generator=g)
+        return {k: v[idx] for k, v in data.items()}
+
+    for _ in range(warmup):
+        algo.update(batch())
+    rates = []
+    for _ in range(repeats):
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            stats = algo.update(batch())
+            n += 1
+        float(stats[next(iter(stats))])  # wait for the last update (a device would still be busy)
+        rates.append(n / (time.perf_counter() - t0))
+    return {"threads": threads, "updates_per_s": round(statistics.median(rates), 2),
+            "updates_per_s_all": [round(r, 2) for r in rates]}
+
+
+def run_benchmark(preset: str, sets: list[str], threads: list[int], seconds: float, warmup: int, repeats: int,
+                  algos=("cql", "bc"), log=None) -> dict:
+    base = make_offline_config("synthetic", preset, sets).cql
+    out = {"preset": preset, "sets": sets, "batch_size": base.batch_size, "num_actions": base.num_actions,
+           "hidden": list(base.hidden), "num_critics": base.num_critics, "obs_dim": OBS_DIM,
+           "action_dim": ACTION_DIM, "seconds": seconds, "repeats": repeats, "machine": machine_info(),
+           "results": {}}
+    for algo in algos:
+        cfg = make_offline_config("synthetic", preset, [*sets, f"cql.algo={algo}"]).cql
+        out["results"][algo] = []
+        for t in threads:
+            if log:
+                log(f"{algo} updates at batch {cfg.batch_size}, {t} thread(s)")
+            out["results"][algo].append(time_updates(cfg, t, seconds, warmup, repeats))
+    return out
+
+
+def format_table(r: dict) -> str:
+    lines = [f"offline updates/s, preset {r['preset']}, batch {r['batch_size']}, {r['num_actions']} random + "
+             f"{r['num_actions']} policy actions, hidden {r['hidden']}, {r['num_critics']} critics:"]
+    for algo, rows in r["results"].items():
+        lines += [f"  {algo}: {u['threads']} thread(s): {u['updates_per_s']:.1f} updates/s" for u in rows]
+    return "\n".join(lines)
