@@ -76,3 +76,17 @@ def test_bench_env_bad_arguments(args, needle, capsys, tmp_path):
     assert len(err.splitlines()) == 1, err
     assert err.startswith("mixline bench: error: ") and needle in err
     assert not out.exists()
+
+
+def test_bench_cql_reports_updates_and_flops(capsys):
+    assert main(["bench", "cql", "--preset", "smoke", "--threads", "1", "--seconds", "0.2", "--repeats", "1",
+                 "--warmup", "1", "--json", "--quiet"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["batch_size"] == 64 and r["num_critics"] == 2 and set(r["results"]) == {"cql", "bc"}
+    cql, bc = r["results"]["cql"][0], r["results"]["bc"][0]
+    assert cql["updates_per_s"] > 0 and cql["gflop_per_update"] > bc["gflop_per_update"] > 0
+
+
+def test_bench_cql_refuses_unknown_algos(capsys):
+    assert main(["bench", "cql", "--algos", "sac"]) == 2
+    assert "--algos takes cql and/or bc" in capsys.readouterr().err

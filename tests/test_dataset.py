@@ -177,3 +177,21 @@ def test_shipped_stage_policies_chained_solve_the_full_task(tmp_path):
     flat = load_flat(out)
     finished = flat["success"][np.r_[np.flatnonzero(np.diff(flat["episode"])), len(flat["episode"]) - 1]]
     assert finished.sum() >= 6, f"chained shipped policies solved only {finished.sum()}/8 episodes"
+
+
+def test_policy_noise_is_seeded_and_bounded():
+    from pathlib import Path
+
+    import mixline
+    from mixline.train.actor import LoadedPolicy
+    root = Path(__file__).resolve().parents[1] / "checkpoints"
+    lp = LoadedPolicy(root / "grasp_lift" / "policy_checkpoint.pt")
+    env = mixline.make_env("coffee/grasp_lift", num_envs=4, seed=0, gripper="auto", auto_hold=True)
+    env.reset(0)
+    clean = lp.actor(env).act()
+    noisy = [lp.actor(env, noise_scale=1.0, generator=torch.Generator().manual_seed(3)).act() for _ in range(2)]
+    assert torch.equal(noisy[0], noisy[1])  # same generator seed, same noise
+    assert not torch.allclose(noisy[0], clean) and noisy[0].abs().max() <= 1.0
+    resid = (noisy[0] - clean)[clean.abs() < 0.5]  # unclipped entries: noise of the policy's own scale
+    assert 0.1 < resid.std().item() < 0.6
+    env.close()

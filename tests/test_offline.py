@@ -222,3 +222,31 @@ def test_critic_ensemble_equals_its_members_run_one_by_one():
         assert torch.allclose(out[k], h.squeeze(-1), atol=1e-5)
     assert torch.allclose(q(obs, act[:, 0]), out[:, :, 0], atol=1e-6)  # one action per state
     assert not torch.allclose(out[0], out[1])  # members are initialized independently
+
+
+def test_warm_start_fits_mean_and_spread_and_holds_alpha():
+    torch.manual_seed(0)
+    b = _batch()
+    algo = CQL(CQLConfig(hidden=(32, 32), num_actions=2, bc_steps=200, actor_lr=3e-3), 3, 2)
+    algo.actor.obs_norm.update(b["observations"])
+    alpha0 = algo.log_alpha.item()
+    for _ in range(200):
+        algo.update(b)
+    assert algo.log_alpha.item() == alpha0  # no entropy term in the warm start, so α is not tuned yet
+    with torch.no_grad():
+        err = (algo.actor(b["observations"]) - b["actions"]).abs().mean().item()
+        _, log_std = algo.actor._dist(b["observations"])
+    assert err < 0.1 and log_std.exp().mean().item() < 0.5  # the data are deterministic: a tight fit
+    algo.update(b)
+    assert algo.log_alpha.item() != alpha0
+
+
+@pytest.mark.parametrize("backup", ["sample", "mean"])
+def test_both_backups_train_and_a_bad_one_is_refused(backup):
+    from mixline.config import ConfigError
+    torch.manual_seed(0)
+    algo = CQL(CQLConfig(hidden=(16,), num_actions=2, backup=backup), 3, 2)
+    stats = algo.update(_batch())
+    assert math.isfinite(stats["loss/bellman"])
+    with pytest.raises(ConfigError, match="backup"):
+        build_offline("d", {"cql": {"backup": "max"}})

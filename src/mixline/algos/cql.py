@@ -12,8 +12,10 @@ datasets. Read top to bottom: networks, config, one update.
   ensemble call, minus Q(s, a_data): the gap each critic is pushed down by, weighted by α′·min_q_weight. With the
   Lagrange form α′ is learned by dual ascent so that the gap settles at `target_gap`.
 - SAC entropy temperature α learned toward target entropy −action_dim.
-- `bc_steps`: the first updates train the actor by log-likelihood of the dataset actions (warm start).
-- Behaviour cloning (`algo: bc`): the same actor, trained by log-likelihood only.
+- `bc_steps`: the first updates train the actor to reproduce the dataset actions (warm start): the
+  mean by squared error, the spread by the data's likelihood with the mean held fixed.
+- Behaviour cloning (`algo: bc`): the same actor, its deterministic action tanh(mean) fitted to the
+  dataset actions by squared error (CORL's and d3rlpy's default BC).
 - `update` returns detached 0-dim tensors: no host-device sync per update; the runner reads them
   once per log interval.
 """
@@ -34,6 +36,7 @@ from mixline.config import require
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 EDGE = 1 - 1e-6  # dataset actions at ±1 are pulled inside for atanh
+SPREAD_EDGE = 1 - 1e-3  # for the warm start's spread fit: atanh(±1 ∓ 1e-3) = ±3.8, not ±7.3
 
 
 class TanhGaussianActor(nn.Module):
@@ -151,6 +154,10 @@ class CQLConfig:
     target_gap: float = 5.0
     alpha_prime_lr: float = 3e-4
     bc_steps: int = 0  # actor warm start by behaviour cloning
+    # a' of the Bellman target: a sample of π(s') (CQL's), or π's deterministic action (see
+    # docs/RESULTS.md: on data from deterministic policies the CQL term pushes sampled actions down
+    # and the sampled backup then drags Q down with them)
+    backup: Literal["sample", "mean"] = "sample"
     reward_scale: float = 0.01  # as PPO's: coffee/full pays up to ~70 per step (stage offsets)
     max_grad_norm: float = 0.0  # 0 = no clipping
 
@@ -214,6 +221,20 @@ class CQL:
                 self.log_alpha_prime.copy_(d["log_alpha_prime"])
 
     # -- update -----------------------------------------------------------------------------
+    def bc_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Deterministic behaviour cloning: squared error of tanh(mean) to the dataset actions, per
+        action dim. (The squashed log-likelihood is dominated by actions at the ±1 limits, whose
+        pre-tanh values atanh(±1 ∓ ε) are outliers: it fits them and nothing else.)"""
+        return ((self.actor(obs) - actions) ** 2).sum(-1).mean()
+
+    def spread_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Negative log-likelihood of the dataset actions with the mean held fixed: fits only the
+        policy's spread to the data's (the warm start's std; the entropy bonus alone would widen it
+        without bound, and a' ~ π(s') in the Bellman target would become random actions)."""
+        mu, log_std = self.actor._dist(obs)
+        u = torch.atanh(actions.clamp(-SPREAD_EDGE, SPREAD_EDGE))
+        return -_squashed_log_prob(u, mu.detach(), log_std).mean()
+
     def parameters(self) -> list[torch.Tensor]:
         """Every learned tensor (networks, target networks, temperatures): what ranks must agree on."""
         mods = [self.actor] + ([self.critic, self.critic_target] if self.cfg.algo == "cql" else [])
@@ -232,7 +253,7 @@ class CQL:
     def update(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         self.steps += 1
         if self.cfg.algo == "bc":
-            loss = -self.actor.log_prob(b["observations"], b["actions"]).mean()
+            loss = self.bc_loss(b["observations"], b["actions"])
             self._step(self.actor_opt, loss, self.actor.parameters())
             return {"loss/actor": loss.detach()}
         cfg = self.cfg
@@ -244,18 +265,21 @@ class CQL:
         # actor and temperature; the CQL policy actions at s are drawn here too (one actor pass)
         pi, logp = self.actor.sample(obs)
         if self.steps <= cfg.bc_steps:
-            actor_loss = (alpha * logp - self.actor.log_prob(obs, act)).mean()
+            actor_loss = self.bc_loss(obs, act) + self.spread_loss(obs, act)
         else:
             actor_loss = (alpha * logp - self.critic(obs, pi).min(0).values).mean()
         self._step(self.actor_opt, actor_loss, self.actor.parameters())
-        alpha_loss = -(self.log_alpha * (logp.detach() - self.action_dim)).mean()  # target entropy -A
-        self._step(self.alpha_opt, alpha_loss, [self.log_alpha])
+        if self.steps > cfg.bc_steps:  # the warm start has no entropy term: α waits for it
+            alpha_loss = -(self.log_alpha * (logp.detach() - self.action_dim)).mean()  # target entropy -A
+            self._step(self.alpha_opt, alpha_loss, [self.log_alpha])
 
         # critics: Bellman error; a' for the backup and the CQL actions at s' from one pass at s'
         with torch.no_grad():
             a_cur, logp_cur = self.actor.sample(obs, n)
             a_nxt, logp_nxt = self.actor.sample(nxt, n + 1)
             a2, a_nxt, logp_nxt = a_nxt[:, 0], a_nxt[:, 1:], logp_nxt[:, 1:]
+            if cfg.backup == "mean":
+                a2 = self.actor(nxt)
             q_next = self.critic_target(nxt, a2).min(0).values
             target = reward + cfg.gamma * (1.0 - b["terminals"].float()) * q_next
         q_data = self.critic(obs, act)  # (E, B)

@@ -3,7 +3,9 @@ transitions (74 observations, 18 actions), with an offline preset's network and 
 
 Each measurement runs `warmup` untimed updates, then updates for `seconds` wall-clock, reading no
 result on the host until the end (as the offline runner does between log intervals); repeated and
-reported as medians, at each torch thread count."""
+reported as medians, at each torch thread count, with the matmul FLOPs of one update (forward and
+backward, counted by torch's FlopCounterMode) and the rate they imply, to set against the
+machine's GEMM throughput."""
 from __future__ import annotations
 
 import statistics
@@ -41,6 +43,10 @@ def time_updates(cql_cfg, threads: int, seconds: float, warmup: int, repeats: in
 
     for _ in range(warmup):
         algo.update(batch())
+    from torch.utils.flop_counter import FlopCounterMode
+    with FlopCounterMode(display=False) as counter:  # matmul FLOPs of one update, forward and backward
+        algo.update(batch())
+    gflop = counter.get_total_flops() / 1e9
     rates = []
     for _ in range(repeats):
         n, t0 = 0, time.perf_counter()
@@ -49,8 +55,9 @@ def time_updates(cql_cfg, threads: int, seconds: float, warmup: int, repeats: in
             n += 1
         float(stats[next(iter(stats))])  # wait for the last update (a device would still be busy)
         rates.append(n / (time.perf_counter() - t0))
-    return {"threads": threads, "updates_per_s": round(statistics.median(rates), 2),
-            "updates_per_s_all": [round(r, 2) for r in rates]}
+    med = statistics.median(rates)
+    return {"threads": threads, "updates_per_s": round(med, 2), "updates_per_s_all": [round(r, 2) for r in rates],
+            "gflop_per_update": round(gflop, 3), "gflop_per_s": round(gflop * med, 1)}
 
 
 def run_benchmark(preset: str, sets: list[str], threads: list[int], seconds: float, warmup: int, repeats: int,
@@ -74,5 +81,6 @@ def format_table(r: dict) -> str:
     lines = [f"offline updates/s, preset {r['preset']}, batch {r['batch_size']}, {r['num_actions']} random + "
              f"{r['num_actions']} policy actions, hidden {r['hidden']}, {r['num_critics']} critics:"]
     for algo, rows in r["results"].items():
-        lines += [f"  {algo}: {u['threads']} thread(s): {u['updates_per_s']:.1f} updates/s" for u in rows]
+        lines += [f"  {algo}: {u['threads']} thread(s): {u['updates_per_s']:.1f} updates/s, "
+                  f"{u['gflop_per_update']:.2f} GFLOP (matmul) per update = {u['gflop_per_s']:.0f} GFLOP/s" for u in rows]
     return "\n".join(lines)

@@ -31,6 +31,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--source", choices=("expert", "policies", "mixed"), default="expert")
     p.add_argument("--policy", dest="policies", action="append", default=[], metavar="STAGE=CHECKPOINT",
                    help="stage policy (grasp_lift, insert, stir), each a checkpoint file or run folder")
+    p.add_argument("--noise-scale", type=float, default=0.0,
+                   help="policies/mixed: act with each stage policy's trained Gaussian noise times this factor "
+                        "(0 = deterministic means; 1 = the policies' own sampling). Widens the states the dataset "
+                        "covers around the policies' trajectories; the executed (noisy) actions are recorded")
     p.add_argument("--expert-fraction", type=float, default=0.5, help="mixed: share of envs driven by the expert")
     p.add_argument("--episodes", type=int, default=256)
     p.add_argument("--num-envs", type=int, default=64)
@@ -64,6 +68,10 @@ def _policy_paths(items: list[str], needed: bool) -> dict[str, str]:
 
 def run(args) -> int:
     check_episode_args(args)
+    if args.noise_scale < 0:
+        raise ConfigError(f"--noise-scale must be >= 0, got {args.noise_scale}")
+    if args.noise_scale > 0 and args.source == "expert":
+        raise ConfigError("--noise-scale is for --source policies or mixed")
     if not 0.0 <= args.expert_fraction <= 1.0:
         raise ConfigError(f"--expert-fraction must be in [0, 1], got {args.expert_fraction}")
     paths = _policy_paths(args.policies, args.source != "expert")
@@ -90,7 +98,9 @@ def run(args) -> int:
     env_kw.update(sets.get("env", {}))
     env = make_env("coffee/full", num_envs=args.num_envs, seed=args.seed, num_threads=args.threads, **env_kw)
     try:
-        actors = [loaded[stage].actor(env) for stage in STAGES] if loaded else []
+        gen = torch.Generator(device=env.device).manual_seed(args.seed + 104729)
+        actors = [loaded[stage].actor(env, noise_scale=args.noise_scale, generator=gen) for stage in STAGES] \
+            if loaded else []
         if args.source == "expert":
             actor = ExpertSource(CoffeeExpert(env))
         elif args.source == "policies":
@@ -112,7 +122,7 @@ def run(args) -> int:
         out = Path(args.out) if args.out else Path("runs/datasets") / dataset_id
         env_config = {**env_kw, "episode_length": env.episode_length}
         meta = {"command": "mixline " + " ".join(sys.argv[1:]), "source": args.source, "seed": args.seed,
-                "num_envs": args.num_envs, "policies": paths, "expert_fraction":
+                "num_envs": args.num_envs, "policies": paths, "noise_scale": args.noise_scale, "expert_fraction":
                 args.expert_fraction if args.source == "mixed" else None, "summary": summary,
                 "source_ids": {"expert": 0, "grasp_lift": 1, "insert": 2, "stir": 3}}
         write_dataset(out, dataset_id, episodes, "coffee/full", env_config, env.obs_dim, env.action_dim, sources,
@@ -120,6 +130,7 @@ def run(args) -> int:
     finally:
         env.close()
     result = {"dataset": str(out), "dataset_id": dataset_id, **summary, "source": args.source, "seed": args.seed,
+              "noise_scale": args.noise_scale,
               "total_wall_clock_s": round(time.perf_counter() - t_start, 2)}
     table = (f"{result['episodes']} episodes ({result['transitions']} transitions) from {args.source}, seed {args.seed}: "
              f"success {100 * result['success_rate']:.1f}%, stage reached {result['stage_reached_counts']}, "

@@ -25,9 +25,16 @@ def _smooth(xs: list[float], k: int = 20) -> list[float]:
     return out
 
 
-def plot_runs(runs: dict[str, str | Path], out, title: str = "") -> Path:
-    """One figure: success (and per-arm sub-goals) and return against wall-clock minutes, one colour
-    per run, wait-phase changes marked."""
+X_AXES = {"minutes": ("wall-clock (min)", lambda r: r["elapsed_s"] / 60),
+          "steps": ("env steps (millions)", lambda r: r["env_steps"] / 1e6)}
+
+
+def plot_runs(runs: dict[str, str | Path], out, title: str = "", x: str = "minutes") -> Path:
+    """One figure: success (and per-arm sub-goals) and return against wall-clock minutes or env
+    steps (`x`), one colour per run, wait-phase changes marked."""
+    if x not in X_AXES:
+        raise ValueError(f"x axis must be one of {sorted(X_AXES)}, got {x!r}")
+    x_label, x_of = X_AXES[x]
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -36,7 +43,7 @@ def plot_runs(runs: dict[str, str | Path], out, title: str = "") -> Path:
     for k, (label, run_dir) in enumerate(runs.items()):
         h = read_history(run_dir)
         colour = f"C{k}"
-        t = [r["elapsed_s"] / 60 for r in h]
+        t = [x_of(r) for r in h]
         for j, (key, name) in enumerate(SERIES):
             ys = [r.get(key) for r in h]
             pts = [(x, y) for x, y in zip(t, ys) if y is not None]
@@ -55,8 +62,8 @@ def plot_runs(runs: dict[str, str | Path], out, title: str = "") -> Path:
                 for ax in (ax_s, ax_r):
                     ax.axvline(x, color=colour, alpha=0.3, lw=0.8)
                 ax_s.text(x, 1.02, b["wait/phase_name"], color=colour, fontsize=7, rotation=90, va="bottom")
-    ax_s.set(xlabel="wall-clock (min)", ylabel="rate", ylim=(0, 1.1), title="success (training rollouts)")
-    ax_r.set(xlabel="wall-clock (min)", ylabel="episode return", title="return (smoothed)")
+    ax_s.set(xlabel=x_label, ylabel="rate", ylim=(0, 1.1), title="success (training rollouts)")
+    ax_r.set(xlabel=x_label, ylabel="episode return", title="return (smoothed)")
     for ax, loc in ((ax_s, "lower right"), (ax_r, "best")):
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc=loc)

@@ -8,12 +8,20 @@ from mixline.algos.wait import WaitConfig, WaitSchedule, current_subgoal
 
 
 class PolicyActor:
-    def __init__(self, env, policy, wait: WaitSchedule | None = None):
+    """`noise_std` (A,) optional: Gaussian noise added to the deterministic action (clipped to
+    [-1, 1]), drawn from `generator` — for collecting data around a policy's own trajectories."""
+
+    def __init__(self, env, policy, wait: WaitSchedule | None = None, noise_std: torch.Tensor | None = None,
+                 generator: torch.Generator | None = None):
         self.env, self.policy, self.wait = env, policy, wait
+        self.noise_std, self.generator = noise_std, generator
 
     def act(self) -> torch.Tensor:
         with torch.no_grad():
             a = self.policy(self.env.last_obs)
+            if self.noise_std is not None:
+                eps = torch.randn(a.shape, generator=self.generator, device=a.device)
+                a = (a + eps * self.noise_std).clamp(-1.0, 1.0)
         if self.wait is None:
             return a
         act_mask, _ = self.wait.masks(current_subgoal(self.env.last_info), self.env.num_envs)
@@ -80,6 +88,14 @@ class LoadedPolicy:
             return None if rule == "auto" else wait_schedule(env, None, None, rule)
         return wait_schedule(env, self.cfg, self.ckpt, rule)
 
-    def actor(self, env, rule: str = "auto") -> PolicyActor:
+    def actor(self, env, rule: str = "auto", noise_scale: float = 0.0,
+              generator: torch.Generator | None = None) -> PolicyActor:
+        """`noise_scale` k > 0 (PPO policies): act with the trained Gaussian's noise scaled by k
+        (k = 1: the policy's own sampling as in training)."""
         check_policy_fits(env, self.policy, env.name or self.task)
-        return PolicyActor(env, self.policy.to(env.device), self.wait(env, rule))
+        noise = None
+        if noise_scale > 0:
+            if self.offline:
+                raise ValueError(f"{self.path}: action noise needs a PPO policy's learned std")
+            noise = (noise_scale * self.policy.model.std.detach()).to(env.device)
+        return PolicyActor(env, self.policy.to(env.device), self.wait(env, rule), noise, generator)
