@@ -4,8 +4,8 @@ datasets. Read top to bottom: networks, config, one update.
 - Actor: tanh-squashed Gaussian, log-std clamped to [-5, 2], with the observation normalizer
   (dataset statistics) inside, so the exported policy takes raw observations.
 - Critics: `num_critics` Q-networks (twin by default) as one batched ensemble, with Polyak-averaged
-  targets; deterministic backup r + γ(1 - terminal)·min Q'(s', a'), a' ~ π(s') (no entropy in the
-  target; CORL's default).
+  targets; backup r + γ(1 - terminal)·min Q'(s', a') with no entropy term (CORL's default), a' ~ π(s')
+  or, with `backup: mean`, π's deterministic action.
   Time-outs are not terminals.
 - CQL(H), importance sampled: logsumexp over `num_actions` uniform random actions (minus their
   log-density), `num_actions` policy actions at s and at s' (minus log π), all evaluated at s in one
@@ -62,10 +62,13 @@ class TanhGaussianActor(nn.Module):
         u = mu + log_std.exp() * torch.randn_like(mu)
         return torch.tanh(u), _squashed_log_prob(u, mu, log_std)
 
-    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor, edge: float = EDGE,
+                 fixed_mean: bool = False) -> torch.Tensor:
+        """log π(actions | obs), actions pulled inside ±edge for atanh; `fixed_mean`: no gradient
+        through the mean (the likelihood then fits the spread only)."""
         mu, log_std = self._dist(obs)
-        u = torch.atanh(actions.clamp(-EDGE, EDGE))
-        return _squashed_log_prob(u, mu, log_std)
+        u = torch.atanh(actions.clamp(-edge, edge))
+        return _squashed_log_prob(u, mu.detach() if fixed_mean else mu, log_std)
 
 
 def _squashed_log_prob(u, mu, log_std):
@@ -231,9 +234,7 @@ class CQL:
         """Negative log-likelihood of the dataset actions with the mean held fixed: fits only the
         policy's spread to the data's (the warm start's std; the entropy bonus alone would widen it
         without bound, and a' ~ π(s') in the Bellman target would become random actions)."""
-        mu, log_std = self.actor._dist(obs)
-        u = torch.atanh(actions.clamp(-SPREAD_EDGE, SPREAD_EDGE))
-        return -_squashed_log_prob(u, mu.detach(), log_std).mean()
+        return -self.actor.log_prob(obs, actions, edge=SPREAD_EDGE, fixed_mean=True).mean()
 
     def parameters(self) -> list[torch.Tensor]:
         """Every learned tensor (networks, target networks, temperatures): what ranks must agree on."""
@@ -262,7 +263,7 @@ class CQL:
         alpha = self.log_alpha.exp().detach()
         n, bsz = cfg.num_actions, obs.shape[0]
 
-        # actor and temperature; the CQL policy actions at s are drawn here too (one actor pass)
+        # actor and temperature
         pi, logp = self.actor.sample(obs)
         if self.steps <= cfg.bc_steps:
             actor_loss = self.bc_loss(obs, act) + self.spread_loss(obs, act)
@@ -273,12 +274,14 @@ class CQL:
             alpha_loss = -(self.log_alpha * (logp.detach() - self.action_dim)).mean()  # target entropy -A
             self._step(self.alpha_opt, alpha_loss, [self.log_alpha])
 
-        # critics: Bellman error; a' for the backup and the CQL actions at s' from one pass at s'
+        # critics: Bellman error; a sampled backup a' comes from the same pass at s' as the CQL actions
         with torch.no_grad():
             a_cur, logp_cur = self.actor.sample(obs, n)
-            a_nxt, logp_nxt = self.actor.sample(nxt, n + 1)
-            a2, a_nxt, logp_nxt = a_nxt[:, 0], a_nxt[:, 1:], logp_nxt[:, 1:]
-            if cfg.backup == "mean":
+            sampled = cfg.backup == "sample"
+            a_nxt, logp_nxt = self.actor.sample(nxt, n + sampled)
+            if sampled:
+                a2, a_nxt, logp_nxt = a_nxt[:, 0], a_nxt[:, 1:], logp_nxt[:, 1:]
+            else:
                 a2 = self.actor(nxt)
             q_next = self.critic_target(nxt, a2).min(0).values
             target = reward + cfg.gamma * (1.0 - b["terminals"].float()) * q_next
