@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from mixline.algos.cql import CQL, CQLConfig, TanhGaussianActor
+from mixline.config import ConfigError
 from mixline.data.dataset import write_dataset
 from mixline.data.recorder import Episode
 from mixline.train.offline import OfflineRunner, build_offline
@@ -250,3 +251,39 @@ def test_both_backups_train_and_a_bad_one_is_refused(backup):
     assert math.isfinite(stats["loss/bellman"])
     with pytest.raises(ConfigError, match="backup"):
         build_offline("d", {"cql": {"backup": "max"}})
+
+
+def test_bc_weight_holds_the_actor_on_the_datas_actions():
+    """The reward ignores the action, so only the BC term ties the policy to the data: with it the
+    actor reproduces the data's actions, without it (same start, same batches) it does not."""
+    b = _batch()
+    errs = {}
+    for w in (0.0, 10.0):
+        torch.manual_seed(0)
+        algo = CQL(CQLConfig(hidden=(32, 32), num_actions=2, actor_lr=3e-3, bc_weight=w), 3, 2)
+        algo.actor.obs_norm.update(b["observations"])
+        for _ in range(300):
+            algo.update(b)
+        with torch.no_grad():
+            errs[w] = (algo.actor(b["observations"]) - b["actions"]).abs().mean().item()
+    assert errs[10.0] < 0.1 and errs[10.0] < 0.5 * errs[0.0], errs
+    with pytest.raises(ConfigError, match="bc_weight"):
+        build_offline("d", {"cql": {"bc_weight": -1}})
+
+
+
+def test_actor_hidden_sizes_the_actor_only_and_survives_export(tmp_path):
+    from mixline.train.offline import load_offline_policy
+    path = _dataset(tmp_path / "d", episodes=2, length=10)
+    cfg = build_offline(str(path), {"run": {"updates": 4, "log_every": 2, "checkpoint_every": 4},
+                                    "cql": {"hidden": [16], "actor_hidden": [32, 24], "batch_size": 8, "num_actions": 2}})
+    runner = OfflineRunner(cfg, tmp_path / "r", writer=False)
+    runner.train()
+    widths = lambda m: [p.shape[0] for n, p in m.named_parameters() if n.endswith("weight") and p.dim() == 2]
+    assert widths(runner.algo.actor)[:2] == [32, 24]
+    assert runner.algo.critic.w_obs.shape[-1] == 16
+    actor, loaded_cfg, _ = load_offline_policy(tmp_path / "r")
+    assert loaded_cfg.cql.actor_hidden == (32, 24) and widths(actor) == widths(runner.algo.actor)
+    runner.close()
+    with pytest.raises(ConfigError, match="actor_hidden"):
+        build_offline("d", {"cql": {"actor_hidden": ["a"]}})

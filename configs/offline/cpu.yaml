@@ -1,6 +1,10 @@
 # 2 CPU cores (sizes measured: docs/RESULTS.md). The reference critics/actor [256,128,64] ELU with
 # 10 sampled actions cost ~4 updates/s here (REFERENCE §3b); 4 sampled actions and a 256 batch keep
-# the reference network while fitting an hour.
+# the reference network at 13-15 updates/s. On data from the near-deterministic stage policies:
+# the deterministic backup (the sampled one drags Q down), a BC term after the warm start (without
+# it the policy leaves the data: 0/64), a small initial temperature (α = 1 widened the policy at
+# once), and BC's measured learning rate 1e-3 (docs/RESULTS.md, the CQL runs).
 defaults:
-  run: {updates: 20000, log_every: 100, checkpoint_every: 1000, max_minutes: 60}
-  cql: {batch_size: 256, num_actions: 4, actor_lr: 1.0e-4, bc_steps: 2000}
+  run: {updates: 12000, log_every: 100, checkpoint_every: 1000, max_minutes: 60}
+  cql: {batch_size: 256, num_actions: 4, actor_lr: 1.0e-3, bc_steps: 2000, backup: mean, bc_weight: 1.0,
+        init_alpha: 0.01}

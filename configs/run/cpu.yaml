@@ -1,8 +1,9 @@
 # The recipe on a 2-core CPU: each stage with the cpu training preset (<= 88 min each), 256-episode
-# banks and evaluations, 256 whole-task episodes for the dataset, CQL with the cpu offline preset.
+# banks and evaluations, 512 whole-task episodes for the dataset (as measured), CQL with the cpu
+# offline preset.
 train_preset: cpu
 bank_episodes: 256
-collect_episodes: 256
+collect_episodes: 512
 num_envs: 64
 offline_preset: cpu
 eval_episodes: 256

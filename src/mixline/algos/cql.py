@@ -14,6 +14,8 @@ datasets. Read top to bottom: networks, config, one update.
 - SAC entropy temperature α learned toward target entropy −action_dim.
 - `bc_steps`: the first updates train the actor to reproduce the dataset actions (warm start): the
   mean by squared error, the spread by the data's likelihood with the mean held fixed.
+- After it the actor minimises (α·log π − min Q)/mean|Q|, plus `bc_weight` × the squared-error BC
+  term when set (TD3+BC's normalisation, so the weight does not depend on the reward scale).
 - Behaviour cloning (`algo: bc`): the same actor, its deterministic action tanh(mean) fitted to the
   dataset actions by squared error (CORL's and d3rlpy's default BC).
 - `update` returns detached 0-dim tensors: no host-device sync per update; the runner reads them
@@ -141,6 +143,7 @@ def conservative_gap(q_sampled: torch.Tensor, log_density: torch.Tensor, q_data:
 class CQLConfig:
     algo: Literal["cql", "bc"] = "cql"
     hidden: tuple[int, ...] = (256, 128, 64)  # REFERENCE §2 (SAC)
+    actor_hidden: tuple[int, ...] = ()  # the actor's own sizes; () = `hidden` (the critics keep `hidden`)
     num_critics: int = 2
     activation: Literal["elu", "relu", "tanh", "silu"] = "elu"
     batch_size: int = 1024
@@ -157,6 +160,10 @@ class CQLConfig:
     target_gap: float = 5.0
     alpha_prime_lr: float = 3e-4
     bc_steps: int = 0  # actor warm start by behaviour cloning
+    # after the warm start: actor loss (α·log π − Q)/mean|Q| + bc_weight·bc_loss (TD3+BC's form;
+    # 0 = CQL's actor loss, whose scale Adam ignores anyway). Keeps the policy on the data's actions,
+    # where narrow data leave CQL's importance-sampled term blind (docs/RESULTS.md)
+    bc_weight: float = 0.0
     # a' of the Bellman target: a sample of π(s') (CQL's), or π's deterministic action (see
     # docs/RESULTS.md: on data from deterministic policies the CQL term pushes sampled actions down
     # and the sampled backup then drags Q down with them)
@@ -174,8 +181,15 @@ class CQLConfig:
         require(0 < self.gamma <= 1, f"config key 'cql.gamma' must be in (0, 1], got {self.gamma}")
         require(0 < self.tau <= 1, f"config key 'cql.tau' must be in (0, 1], got {self.tau}")
         require(self.bc_steps >= 0, f"config key 'cql.bc_steps' must be >= 0, got {self.bc_steps}")
+        require(self.bc_weight >= 0, f"config key 'cql.bc_weight' must be >= 0, got {self.bc_weight}")
         require(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
                 f"config key 'cql.hidden' must be a non-empty list of positive sizes, got {self.hidden}")
+        require(all(h >= 1 for h in self.actor_hidden),
+                f"config key 'cql.actor_hidden' must be a list of positive sizes, got {self.actor_hidden}")
+
+    @property
+    def actor_layers(self) -> list[int]:
+        return list(self.actor_hidden or self.hidden)
 
 
 class CQL:
@@ -185,7 +199,7 @@ class CQL:
     def __init__(self, cfg: CQLConfig, obs_dim: int, action_dim: int):
         self.cfg, self.action_dim = cfg, action_dim
         h = list(cfg.hidden)
-        self.actor = TanhGaussianActor(obs_dim, action_dim, h, cfg.activation)
+        self.actor = TanhGaussianActor(obs_dim, action_dim, cfg.actor_layers, cfg.activation)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.steps = 0
         if cfg.algo == "bc":
@@ -268,7 +282,10 @@ class CQL:
         if self.steps <= cfg.bc_steps:
             actor_loss = self.bc_loss(obs, act) + self.spread_loss(obs, act)
         else:
-            actor_loss = (alpha * logp - self.critic(obs, pi).min(0).values).mean()
+            q_pi = self.critic(obs, pi).min(0).values
+            actor_loss = (alpha * logp - q_pi).mean() / q_pi.abs().mean().detach().clamp_min(1e-3)
+            if cfg.bc_weight > 0:
+                actor_loss = actor_loss + cfg.bc_weight * self.bc_loss(obs, act)
         self._step(self.actor_opt, actor_loss, self.actor.parameters())
         if self.steps > cfg.bc_steps:  # the warm start has no entropy term: α waits for it
             alpha_loss = -(self.log_alpha * (logp.detach() - self.action_dim)).mean()  # target entropy -A

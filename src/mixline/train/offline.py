@@ -59,7 +59,8 @@ class OfflineConfig:
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        d["cql"]["hidden"] = list(self.cql.hidden)
+        for key in ("hidden", "actor_hidden"):
+            d["cql"][key] = list(getattr(self.cql, key))
         return d
 
     @classmethod
@@ -72,11 +73,12 @@ def build_offline(dataset: str, sections: dict, preset: str = "") -> OfflineConf
     if unknown:
         raise ConfigError(f"unknown config section(s) {sorted(unknown)} (known: {list(SECTIONS)})")
     cql = dict(sections.get("cql", {}) or {})
-    if "hidden" in cql:
-        h = cql["hidden"]
-        if not isinstance(h, (list, tuple)) or not all(isinstance(x, int) and not isinstance(x, bool) for x in h):
-            raise ConfigError(f"config key 'cql.hidden' must be a list of integers, got {h!r}")
-        cql["hidden"] = tuple(h)
+    for key in ("hidden", "actor_hidden"):
+        if key in cql:
+            h = cql[key]
+            if not isinstance(h, (list, tuple)) or not all(isinstance(x, int) and not isinstance(x, bool) for x in h):
+                raise ConfigError(f"config key 'cql.{key}' must be a list of integers, got {h!r}")
+            cql[key] = tuple(h)
     return OfflineConfig(dataset=str(dataset),
                          run=apply_overrides(OfflineRunConfig(), sections.get("run", {}) or {}, "run config"),
                          cql=apply_overrides(CQLConfig(), cql, "cql config"), preset=preset)
@@ -215,6 +217,6 @@ def load_offline_policy(path):
     ckpt = load_offline(path)
     cfg = OfflineConfig.from_dict(ckpt["config"])
     spec = ckpt["model_spec"]
-    actor = TanhGaussianActor(spec["obs_dim"], spec["action_dim"], list(cfg.cql.hidden), cfg.cql.activation)
+    actor = TanhGaussianActor(spec["obs_dim"], spec["action_dim"], cfg.cql.actor_layers, cfg.cql.activation)
     actor.load_state_dict(ckpt["algo"]["actor"])
     return actor.eval(), cfg, ckpt
