@@ -195,3 +195,21 @@ def test_policy_noise_is_seeded_and_bounded():
     resid = (noisy[0] - clean)[clean.abs() < 0.5]  # unclipped entries: noise of the policy's own scale
     assert 0.1 < resid.std().item() < 0.6
     env.close()
+
+
+def test_stage_chain_switch_delay_keeps_the_finished_stages_policy_on_for_d_steps():
+    from mixline.data.collect import StageChain
+    env = mixline.make_env("coffee/full", 2, seed=0, num_threads=1)
+    env.reset()
+    chain = StageChain(env, [_Const(env, 0.1), _Const(env, 0.2), _Const(env, 0.3)], switch_delay=2)
+    prog = env.task.progress
+    seen = []
+    for stage in ([0, 0], [1, 0], [1, 0], [1, 1], [1, 0], [2, 0]):  # env 1: stage 1, then a reset to 0
+        prog.stage_reached = torch.tensor(stage)
+        seen.append([round(x, 1) for x in chain.act()[:, 0].tolist()])
+        assert chain.source().tolist() == [round(v * 10) for v in seen[-1]]
+    assert [s[0] for s in seen] == [0.1, 0.1, 0.1, 0.2, 0.2, 0.2]  # 2 steps of stage 0's policy past success
+    assert [s[1] for s in seen] == [0.1, 0.1, 0.1, 0.1, 0.1, 0.1]  # after the reset: stage 0's at once
+    with pytest.raises(ValueError, match="switch_delay"):
+        StageChain(env, [_Const(env, 0.1)] * 3, switch_delay=-1)
+    env.close()

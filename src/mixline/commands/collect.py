@@ -35,6 +35,9 @@ def add_parser(subparsers) -> None:
                    help="policies/mixed: act with each stage policy's trained Gaussian noise times this factor "
                         "(0 = deterministic means; 1 = the policies' own sampling). Widens the states the dataset "
                         "covers around the policies' trajectories; the executed (noisy) actions are recorded")
+    p.add_argument("--switch-delay", type=int, default=0,
+                   help="policies/mixed: stage k's policy keeps acting this many steps after stage k's success "
+                        "before stage k+1's takes over (0 = the step after)")
     p.add_argument("--expert-fraction", type=float, default=0.5, help="mixed: share of envs driven by the expert")
     p.add_argument("--episodes", type=int, default=256)
     p.add_argument("--num-envs", type=int, default=64)
@@ -68,6 +71,8 @@ def _policy_paths(items: list[str], needed: bool) -> dict[str, str]:
 
 def run(args) -> int:
     check_episode_args(args)
+    if args.switch_delay < 0:
+        raise ConfigError(f"--switch-delay must be >= 0, got {args.switch_delay}")
     if args.noise_scale < 0:
         raise ConfigError(f"--noise-scale must be >= 0, got {args.noise_scale}")
     if args.noise_scale > 0 and args.source == "expert":
@@ -104,9 +109,9 @@ def run(args) -> int:
         if args.source == "expert":
             actor = ExpertSource(CoffeeExpert(env))
         elif args.source == "policies":
-            actor = StageChain(env, actors)
+            actor = StageChain(env, actors, args.switch_delay)
         else:
-            actor = Mixed(env, CoffeeExpert(env), StageChain(env, actors), round(args.expert_fraction * args.num_envs))
+            actor = Mixed(env, CoffeeExpert(env), StageChain(env, actors, args.switch_delay), round(args.expert_fraction * args.num_envs))
         bar = None
         if not args.quiet:
             from tqdm import tqdm
@@ -122,7 +127,8 @@ def run(args) -> int:
         out = Path(args.out) if args.out else Path("runs/datasets") / dataset_id
         env_config = {**env_kw, "episode_length": env.episode_length}
         meta = {"command": "mixline " + " ".join(sys.argv[1:]), "source": args.source, "seed": args.seed,
-                "num_envs": args.num_envs, "policies": paths, "noise_scale": args.noise_scale, "expert_fraction":
+                "num_envs": args.num_envs, "policies": paths, "noise_scale": args.noise_scale,
+                "switch_delay": args.switch_delay, "expert_fraction":
                 args.expert_fraction if args.source == "mixed" else None, "summary": summary,
                 "source_ids": {"expert": 0, "grasp_lift": 1, "insert": 2, "stir": 3}}
         write_dataset(out, dataset_id, episodes, "coffee/full", env_config, env.obs_dim, env.action_dim, sources,

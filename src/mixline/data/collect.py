@@ -16,23 +16,41 @@ SOURCE_IDS = {"expert": 0, "grasp_lift": 1, "insert": 2, "stir": 3}  # per-step 
 
 class StageChain:
     """Actors per stage; each env's action comes from the actor of the stage it works on (the
-    task's stage progress: 0 grasp_lift, 1 insert, 2 stir, and stir after the end)."""
+    task's stage progress: 0 grasp_lift, 1 insert, 2 stir, and stir after the end).
 
-    def __init__(self, env, actors: list):
+    `switch_delay` d > 0: stage k's actor keeps acting for d steps after stage k's success before
+    stage k+1's takes over, so the data go past each success threshold before the next behaviour
+    starts (a policy that does not observe the stage then has no mixed labels at the threshold)."""
+
+    def __init__(self, env, actors: list, switch_delay: int = 0):
         if len(actors) != len(STAGES):
             raise ValueError(f"need one actor per stage {STAGES}, got {len(actors)}")
-        self.env, self.actors = env, actors
+        if switch_delay < 0:
+            raise ValueError(f"switch_delay must be >= 0, got {switch_delay}")
+        self.env, self.actors, self.switch_delay = env, actors, switch_delay
+        self._prev = self.stage().clone()
+        self._since_up = torch.full_like(self._prev, switch_delay)  # steps since the stage last advanced
+        self._acting = self._prev.clone()
 
     def stage(self) -> torch.Tensor:
         return self.env.task.progress.stage_reached.clamp(max=len(STAGES) - 1)
 
-    def act(self) -> torch.Tensor:
+    def acting_stage(self) -> torch.Tensor:
+        """The stage whose actor acts now; call once per env step."""
         stage = self.stage()
+        up = stage > self._prev
+        self._since_up = torch.where(up, 0, torch.where(stage < self._prev, self.switch_delay, self._since_up + 1))
+        self._prev = stage.clone()
+        self._acting = torch.where(self._since_up < self.switch_delay, (stage - 1).clamp(min=0), stage)
+        return self._acting
+
+    def act(self) -> torch.Tensor:
+        stage = self.acting_stage()
         actions = torch.stack([a.act() for a in self.actors])  # (3, N, A): stateless policies
         return actions.gather(0, stage.view(1, -1, 1).expand(1, -1, actions.shape[-1]))[0]
 
     def source(self) -> torch.Tensor:
-        return self.stage() + SOURCE_IDS["grasp_lift"]
+        return self._acting + SOURCE_IDS["grasp_lift"]
 
 
 class Mixed:
