@@ -56,19 +56,20 @@ class TanhGaussianActor(nn.Module):
         """Deterministic action tanh(mean) of raw observations (what export ships)."""
         return torch.tanh(self._dist(obs)[0])
 
-    def sample(self, obs: torch.Tensor, n: int | None = None):
-        """Actions (B[, n], A) and their log-probabilities (B[, n]) by the reparameterization trick."""
-        mu, log_std = self._dist(obs)
+    def sample(self, obs: torch.Tensor, n: int | None = None, dist=None):
+        """Actions (B[, n], A) and their log-probabilities (B[, n]) by the reparameterization trick;
+        `dist`: (mean, log_std) of `obs` when already computed."""
+        mu, log_std = dist if dist is not None else self._dist(obs)
         if n is not None:
             mu, log_std = mu.unsqueeze(1).expand(-1, n, -1), log_std.unsqueeze(1).expand(-1, n, -1)
         u = mu + log_std.exp() * torch.randn_like(mu)
         return torch.tanh(u), _squashed_log_prob(u, mu, log_std)
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor, edge: float = EDGE,
-                 fixed_mean: bool = False) -> torch.Tensor:
+                 fixed_mean: bool = False, dist=None) -> torch.Tensor:
         """log π(actions | obs), actions pulled inside ±edge for atanh; `fixed_mean`: no gradient
-        through the mean (the likelihood then fits the spread only)."""
-        mu, log_std = self._dist(obs)
+        through the mean (the likelihood then fits the spread only); `dist` as in `sample`."""
+        mu, log_std = dist if dist is not None else self._dist(obs)
         u = torch.atanh(actions.clamp(-edge, edge))
         return _squashed_log_prob(u, mu.detach() if fixed_mean else mu, log_std)
 
@@ -238,17 +239,18 @@ class CQL:
                 self.log_alpha_prime.copy_(d["log_alpha_prime"])
 
     # -- update -----------------------------------------------------------------------------
-    def bc_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def bc_loss(self, obs: torch.Tensor, actions: torch.Tensor, dist=None) -> torch.Tensor:
         """Deterministic behaviour cloning: squared error of tanh(mean) to the dataset actions, per
         action dim. (The squashed log-likelihood is dominated by actions at the ±1 limits, whose
         pre-tanh values atanh(±1 ∓ ε) are outliers: it fits them and nothing else.)"""
-        return ((self.actor(obs) - actions) ** 2).sum(-1).mean()
+        mu = dist[0] if dist is not None else self.actor._dist(obs)[0]
+        return ((torch.tanh(mu) - actions) ** 2).sum(-1).mean()
 
-    def spread_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def spread_loss(self, obs: torch.Tensor, actions: torch.Tensor, dist=None) -> torch.Tensor:
         """Negative log-likelihood of the dataset actions with the mean held fixed: fits only the
         policy's spread to the data's (the warm start's std; the entropy bonus alone would widen it
         without bound, and a' ~ π(s') in the Bellman target would become random actions)."""
-        return -self.actor.log_prob(obs, actions, edge=SPREAD_EDGE, fixed_mean=True).mean()
+        return -self.actor.log_prob(obs, actions, edge=SPREAD_EDGE, fixed_mean=True, dist=dist).mean()
 
     def parameters(self) -> list[torch.Tensor]:
         """Every learned tensor (networks, target networks, temperatures): what ranks must agree on."""
@@ -277,15 +279,16 @@ class CQL:
         alpha = self.log_alpha.exp().detach()
         n, bsz = cfg.num_actions, obs.shape[0]
 
-        # actor and temperature
-        pi, logp = self.actor.sample(obs)
+        # actor and temperature: one actor pass at s serves the sample and the BC terms
+        dist = self.actor._dist(obs)
+        pi, logp = self.actor.sample(obs, dist=dist)
         if self.steps <= cfg.bc_steps:
-            actor_loss = self.bc_loss(obs, act) + self.spread_loss(obs, act)
+            actor_loss = self.bc_loss(obs, act, dist) + self.spread_loss(obs, act, dist)
         else:
             q_pi = self.critic(obs, pi).min(0).values
             actor_loss = (alpha * logp - q_pi).mean() / q_pi.abs().mean().detach().clamp_min(1e-3)
             if cfg.bc_weight > 0:
-                actor_loss = actor_loss + cfg.bc_weight * self.bc_loss(obs, act)
+                actor_loss = actor_loss + cfg.bc_weight * self.bc_loss(obs, act, dist)
         self._step(self.actor_opt, actor_loss, self.actor.parameters())
         if self.steps > cfg.bc_steps:  # the warm start has no entropy term: α waits for it
             alpha_loss = -(self.log_alpha * (logp.detach() - self.action_dim)).mean()  # target entropy -A

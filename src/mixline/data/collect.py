@@ -28,7 +28,7 @@ class StageChain:
         if switch_delay < 0:
             raise ValueError(f"switch_delay must be >= 0, got {switch_delay}")
         self.env, self.actors, self.switch_delay = env, actors, switch_delay
-        self._prev = self.stage().clone()
+        self._prev = self.stage()
         self._since_up = torch.full_like(self._prev, switch_delay)  # steps since the stage last advanced
         self._acting = self._prev.clone()
 
@@ -40,7 +40,7 @@ class StageChain:
         stage = self.stage()
         up = stage > self._prev
         self._since_up = torch.where(up, 0, torch.where(stage < self._prev, self.switch_delay, self._since_up + 1))
-        self._prev = stage.clone()
+        self._prev = stage
         self._acting = torch.where(self._since_up < self.switch_delay, (stage - 1).clamp(min=0), stage)
         return self._acting
 
