@@ -137,22 +137,29 @@ def test_physics_fault_in_one_world_terminates_only_that_world():
     env.close()
 
 
-def test_full_task_advances_through_the_stages_in_order(monkeypatch):
-    """coffee/full: stage k+1 counts only after stage k succeeded; conditions are scripted here."""
+@pytest.mark.parametrize("observe_stage", [False, True])
+def test_full_task_advances_through_the_stages_in_order(monkeypatch, observe_stage):
+    """coffee/full: stage k+1 counts only after stage k succeeded; conditions are scripted here.
+    With observe_stage, the observation after each step carries the stage reached in that step."""
     from mixline.tasks.coffee import success as S
     script = {"lift": False, "insert": False, "turns": 0.0}
     monkeypatch.setattr(S, "arm_lifted_and_held", lambda st, h: torch.tensor([[script["lift"]] * 2]))
     monkeypatch.setattr(S, "inserted", lambda st, d, u: torch.tensor([script["insert"]]))
     monkeypatch.setattr(S.Progress, "stir", lambda self, st, stirring: torch.where(
         stirring, torch.tensor([script["turns"]], dtype=torch.float64), 0.0))
-    env = mixline.make_env("coffee/full", num_envs=1, seed=0, success_hold_steps=3, drop_grace_steps=10**6)
-    env.reset()
+    env = mixline.make_env("coffee/full", num_envs=1, seed=0, success_hold_steps=3, drop_grace_steps=10**6,
+                           observe_stage=observe_stage)
+    obs = env.reset()
+    assert obs.shape == (1, 77 if observe_stage else 74) and env.obs_dim == obs.shape[1]
 
     def run(steps, **cond):
         script.update(cond)
         for _ in range(steps):
-            _, _, term, _, info = env.step(torch.zeros(1, 18))
-        return int(info["stage_reached"][0]), bool(info["success"][0])
+            obs, _, term, _, info = env.step(torch.zeros(1, 18))
+        stage = int(info["stage_reached"][0])
+        if observe_stage:  # one-hot of the stage worked on; the stir entry stays set after the end
+            assert obs[0, 74:].tolist() == [float(k == min(stage, 2)) for k in range(3)]
+        return stage, bool(info["success"][0])
 
     assert run(5, insert=True, turns=2.0) == (0, False)  # inserting before grasping counts for nothing
     assert run(2, lift=True, insert=False) == (0, False)  # held for 2 of 3 steps
@@ -161,6 +168,28 @@ def test_full_task_advances_through_the_stages_in_order(monkeypatch):
     assert run(1) == (2, False)
     assert run(1, turns=0.5) == (2, False)
     assert run(1, turns=1.0) == (3, True)
+    env.close()
+
+
+def test_observe_stage_is_for_the_full_task_and_stage_policies_read_its_base_entries():
+    from mixline.config import ConfigError
+    from mixline.train.actor import PolicyActor
+    with pytest.raises(ConfigError, match="observe_stage"):
+        mixline.make_env("coffee/insert", num_envs=1, observe_stage=True)
+    env = mixline.make_env("coffee/full", num_envs=2, seed=0, num_threads=1, observe_stage=True)
+    env.reset()
+
+    class Linear(torch.nn.Linear):  # a policy reports its input width as obs_dim
+        obs_dim, action_dim = property(lambda s: s.in_features), property(lambda s: s.out_features)
+
+    seen = []
+    stage_policy = Linear(74, 18)
+    stage_policy.register_forward_pre_hook(lambda m, x: seen.append(x[0].shape))
+    PolicyActor(env, stage_policy).act()
+    assert seen == [(2, 74)]  # the stage entries are cut off for a policy of the shared 74
+    assert PolicyActor(env, Linear(77, 18)).act().shape == (2, 18)
+    with pytest.raises(ConfigError, match="maps 75 -> 18"):
+        PolicyActor(env, Linear(75, 18))
     env.close()
 
 

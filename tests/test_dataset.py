@@ -69,6 +69,9 @@ def test_dataset_round_trips_through_minari_and_the_flat_view(tmp_path, monkeypa
     meta = dataset_meta(ds)
     assert meta["task"] == "coffee/full" and meta["sources"] == ["random"] and meta["seeds"] == [5]
     assert meta["env_config"] == {"episode_length": 7} and meta["meta"] == {"note": "test"}
+    rebuilt = ds.recover_environment().unwrapped  # Minari rebuilds the recorded task with its config
+    assert rebuilt.task_name == "coffee/full" and rebuilt.batched.episode_length == 7
+    rebuilt.close()
     flat = load_flat(path, obs_dim=74, action_dim=18)
     n = sum(len(e) for e in episodes)
     assert flat["observations"].shape == (n, 74) and flat["next_observations"].shape == (n, 74)

@@ -40,8 +40,9 @@ def _env_spec(task: str, env_config: dict):
     ids = {v: k for k, v in GYM_IDS.items()}
     if task not in ids:
         return None
+    spec = gym.spec(ids[task])
     kwargs = {k: v for k, v in env_config.items() if k not in ("num_threads",)}
-    return dataclasses.replace(gym.spec(ids[task]), kwargs=kwargs)
+    return dataclasses.replace(spec, kwargs={**spec.kwargs, **kwargs})  # the spec's own kwargs name the task
 
 
 def write_dataset(path, dataset_id: str, episodes: list[Episode], task: str, env_config: dict,

@@ -66,8 +66,8 @@ class BatchedEnv:
         actions = self._check_actions(actions)
         self.task.apply_actions(actions)
         self.backend.step()
-        obs = self.task.observe()
         res = self.task.evaluate()
+        obs = self.task.observe()  # after evaluate: an observation may carry the progress it just updated
         fault = self._faults(obs, res)
         self.episode_step += 1
         self.episode_return += res.reward

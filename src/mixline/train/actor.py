@@ -15,10 +15,11 @@ class PolicyActor:
                  generator: torch.Generator | None = None):
         self.env, self.policy, self.wait = env, policy, wait
         self.noise_std, self.generator = noise_std, generator
+        self.obs_dim = check_policy_fits(env, policy, env.name or "the env")
 
     def act(self) -> torch.Tensor:
         with torch.no_grad():
-            a = self.policy(self.env.last_obs)
+            a = self.policy(self.env.last_obs[:, :self.obs_dim])
             if self.noise_std is not None:
                 eps = torch.randn(a.shape, generator=self.generator, device=a.device)
                 a = (a + eps * self.noise_std).clamp(-1.0, 1.0)
@@ -48,12 +49,16 @@ def policy_dims(policy) -> tuple[int, int]:
     return m.obs_dim, m.action_dim
 
 
-def check_policy_fits(env, policy, name: str) -> None:
+def check_policy_fits(env, policy, name: str) -> int:
+    """The observation entries the policy reads: all of the env's, or its task's base entries when
+    the env appends extras after them (a stage policy on coffee/full with observe_stage)."""
     from mixline.config import ConfigError
     obs_dim, action_dim = policy_dims(policy)
-    if (env.obs_dim, env.action_dim) != (obs_dim, action_dim):
+    fits = obs_dim in (env.obs_dim, getattr(env.task, "base_obs_dim", env.obs_dim))
+    if not fits or env.action_dim != action_dim:
         raise ConfigError(f"checkpoint policy maps {obs_dim} -> {action_dim}, "
                           f"{name} has obs {env.obs_dim}, actions {env.action_dim}")
+    return obs_dim
 
 
 class LoadedPolicy:
@@ -92,7 +97,6 @@ class LoadedPolicy:
               generator: torch.Generator | None = None) -> PolicyActor:
         """`noise_scale` k > 0 (PPO policies): act with the trained Gaussian's noise scaled by k
         (k = 1: the policy's own sampling as in training)."""
-        check_policy_fits(env, self.policy, env.name or self.task)
         noise = None
         if noise_scale > 0:
             if self.offline:

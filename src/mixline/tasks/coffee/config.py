@@ -33,6 +33,10 @@ class CoffeeConfig:
     # Also report each arm's share of the reward, info["group_reward"] (N, 2): its own terms plus half
     # of the scene's (PPO's per-arm credit, ppo.credit: per_arm). Sums to the reward.
     group_rewards: bool = False
+    # Full task: append the stage worked on (one-hot grasp_lift, insert, stir; stir after the end) to the
+    # observation, 77 entries. The stage follows from the success history, which a policy of the 74
+    # entries cannot see: near a stage's success threshold its states look like the next stage's start.
+    observe_stage: bool = False
     state_bank: str = ""  # .npz of saved full physics states to reset from (instead of the home pose)
     # Stage-1 success: both objects held by both fingers of their gripper and lifted this high
     # above their rest height, for this many consecutive control steps.
@@ -94,6 +98,8 @@ class CoffeeConfig:
     def validate(self) -> None:
         require(not (self.terminate_on_success and self.truncate_on_success),
                 "config keys 'terminate_on_success' and 'truncate_on_success' exclude each other")
+        require(not self.observe_stage or self.stage == "full",
+                f"config key 'observe_stage' is for stage 'full' (a stage task's stage is fixed), got stage {self.stage!r}")
         require(self.episode_length > 0, f"config key 'episode_length' must be > 0, got {self.episode_length}")
         require(self.control_dt > 0, f"config key 'control_dt' must be > 0, got {self.control_dt}")
         require(self.substeps > 0, f"config key 'substeps' must be > 0, got {self.substeps}")

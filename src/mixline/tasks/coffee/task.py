@@ -21,10 +21,11 @@ from mixline.tasks.coffee.state import CoffeeState, StateReader
 
 ACTION_DIM = 18
 STAGES = {"grasp_lift": 0, "insert": 1, "stir": 2, "full": 0}
+NUM_STAGES = 3
 
 
 class CoffeeTask(Task):
-    obs_dim = OBS_DIM
+    base_obs_dim = OBS_DIM  # the shared 74 entries; observe_stage appends NUM_STAGES after them
     action_dim = ACTION_DIM
     action_groups = {"spoon_arm": list(range(9)), "cup_arm": list(range(9, 18))}
     state_attrs = ("targets", "unheld", "last_actions", "time_seen", "progress.streak", "progress.stage_reached",
@@ -33,6 +34,7 @@ class CoffeeTask(Task):
     def __init__(self, cfg: CoffeeConfig, backend):
         self.cfg = cfg
         self.backend = backend
+        self.obs_dim = OBS_DIM + (NUM_STAGES if cfg.observe_stage else 0)
         self.episode_length = cfg.episode_length
         m = backend.model
         self.idx = SceneIndex.from_model(m)
@@ -155,8 +157,12 @@ class CoffeeTask(Task):
         # Object grasp sites minus gripper sites, spoon then cup, in one gather.
         rel = b.site_xpos[:, self.obs_sites[0]] - b.site_xpos[:, self.obs_sites[1]]
         poses = b.qpos[:, self.object_qpos]
-        return coffee_observation(b.qpos[:, self.q_adr], b.qvel[:, self.qd_adr], self.q_low, self.q_high,
-                                  rel[:, 0], rel[:, 1], poses[:, :7], poses[:, 7:], self.cfg.obs_clip)
+        obs = coffee_observation(b.qpos[:, self.q_adr], b.qvel[:, self.qd_adr], self.q_low, self.q_high,
+                                 rel[:, 0], rel[:, 1], poses[:, :7], poses[:, 7:], self.cfg.obs_clip)
+        if not self.cfg.observe_stage:
+            return obs
+        stage = self.progress.stage_reached.clamp(max=NUM_STAGES - 1)
+        return torch.cat([obs, torch.nn.functional.one_hot(stage, NUM_STAGES).to(obs.dtype)], 1)
 
     # -- success and failure ----------------------------------------------------------------
     def state(self) -> CoffeeState:
