@@ -287,3 +287,17 @@ def test_actor_hidden_sizes_the_actor_only_and_survives_export(tmp_path):
     runner.close()
     with pytest.raises(ConfigError, match="actor_hidden"):
         build_offline("d", {"cql": {"actor_hidden": ["a"]}})
+
+
+def test_shipped_whole_task_policy_solves_the_full_task(capsys):
+    # Regression for checkpoints/whole_task: it builds its own 77-entry env (observe_stage) from the
+    # env config it carries and solves most short evaluations (7/8 measured on this seed).
+    from pathlib import Path
+
+    from mixline.cli import main
+    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "whole_task" / "cql_checkpoint.pt"
+    assert main(["eval", str(ckpt), "--episodes", "8", "--num-envs", "8", "--seed", "7", "--threads", "1",
+                 "--json", "--quiet"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["policy_kind"] == "offline" and r["env_config"]["observe_stage"] is True
+    assert r["successes"] >= 6, f"shipped whole-task policy solved only {r['successes']}/8"

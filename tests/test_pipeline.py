@@ -30,6 +30,8 @@ def test_smoke_run_produces_every_artifact_and_resumes(tmp_path, monkeypatch, ca
     for name in ("7_eval_cql", "7_eval_chain", "7_eval_ppo_full"):
         r = json.loads((out / "steps" / f"{name}.json").read_text())
         assert r["episodes"] == 8 and set(r["stage_success"]) == {"grasp_lift", "insert", "stir"}
+    # the preset's observe_stage: the dataset and the offline policies see the stage (77 entries)
+    assert json.loads((out / "steps" / "7_eval_cql.json").read_text())["env_config"]["observe_stage"] is True
     budget = json.loads((out / "steps" / "6_train_ppo_full.json").read_text())
     assert budget["env_steps"] >= budget["env_step_budget"]  # same env-step budget as the three stages
     # An interrupted run: the stir stage's result and the evaluations are gone, its checkpoint stays.

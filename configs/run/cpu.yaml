@@ -7,3 +7,4 @@ collect_episodes: 512
 num_envs: 64
 offline_preset: cpu
 eval_episodes: 256
+observe_stage: true  # the dataset records the stage worked on (docs/observation.md)

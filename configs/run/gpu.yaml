@@ -5,3 +5,4 @@ collect_episodes: 4096
 num_envs: 1024
 offline_preset: gpu
 eval_episodes: 1024
+observe_stage: true  # the dataset records the stage worked on (docs/observation.md)

@@ -8,3 +8,4 @@ offline_preset: smoke
 eval_episodes: 8
 eval_episode_length: 120
 video: true
+observe_stage: true  # the dataset records the stage worked on (docs/observation.md)

@@ -42,6 +42,8 @@ class RunRecipe:
     min_bank_rows: int = 16
     collect_episodes: int = 256
     collect_source: str = "policies"  # policies | mixed
+    # The dataset (and so the offline policies) observe the stage worked on (env.observe_stage).
+    observe_stage: bool = False
     expert_fraction: float = 0.5
     num_envs: int = 64
     offline_preset: str = "cpu"
@@ -171,7 +173,8 @@ class Pipeline:
         self.step("4_collect", lambda: _cli(
             ["collect", "--source", r.collect_source, *pols, "--expert-fraction", str(r.expert_fraction),
              "--episodes", str(r.collect_episodes), "--num-envs", str(r.num_envs), "--seed", str(r.seed + 1),
-             "--out", str(dataset), "--overwrite", "--json", "--quiet", *self._full_len()]))
+             "--out", str(dataset), "--overwrite", "--json", "--quiet", *self._full_len(),
+             *(["--set", "env.observe_stage=true"] if r.observe_stage else [])]))
         for algo in ("cql", "bc"):
             run_dir = out / "offline" / algo
             sets = [x for kv in r.offline_sets for x in ("--set", kv)]
