@@ -102,4 +102,6 @@ class LoadedPolicy:
             if self.offline:
                 raise ValueError(f"{self.path}: action noise needs a PPO policy's learned std")
             noise = (noise_scale * self.policy.model.std.detach()).to(env.device)
-        return PolicyActor(env, self.policy.to(env.device), self.wait(env, rule), noise, generator)
+        actor = PolicyActor(env, self.policy.to(env.device), None, noise, generator)  # checks the fit first
+        actor.wait = self.wait(env, rule)
+        return actor
