@@ -60,6 +60,7 @@ class CpuBackend:
 
     Buffers (leading dim N, float64, shared with numpy): `qpos, qvel, ctrl, site_xpos, site_xmat,
     sensordata, time`. `ctrl` is read at every `step()`; the others are written after it.
+    `generation` counts the changes of the worlds, so a reader can tell a cached read is current.
     """
 
     device = torch.device("cpu")
@@ -79,6 +80,7 @@ class CpuBackend:
             raise ValueError(f"substeps must be positive, got {substeps}")
         self.model = model
         self.num_envs = num_envs
+        self.generation = 0  # bumped whenever the worlds change (step, resets, restore)
         self.substeps = substeps
         self.num_threads = min(num_threads or default_threads(), num_envs)
         self.datas = [mujoco.MjData(model) for _ in range(num_envs)]
@@ -139,11 +141,13 @@ class CpuBackend:
         self._gather(ids)
 
     def step(self) -> None:
+        self.generation += 1
         self._pool.run(self._step_block)
 
     # -- resets and state -------------------------------------------------------------------
     def reset_to(self, env_ids, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray) -> None:
         """Fresh worlds (time 0, no warm start) at the given joint state and controls."""
+        self.generation += 1
         m = self.model
         for k, i in enumerate(_as_ids(env_ids)):
             d = self.datas[i]
@@ -163,6 +167,7 @@ class CpuBackend:
         return out
 
     def set_state(self, env_ids, states: np.ndarray) -> None:
+        self.generation += 1
         ids = _as_ids(env_ids)
         states = np.asarray(states, dtype=np.float64)
         if states.shape != (len(ids), self.state_size):
@@ -186,6 +191,7 @@ class CpuBackend:
 
     def restore(self, snap: dict[str, np.ndarray]) -> None:
         """Inverse of `snapshot`: later steps repeat those after the snapshot bit-for-bit."""
+        self.generation += 1
         worlds = np.asarray(snap["worlds"], dtype=np.float64)
         size = mujoco.mj_stateSize(self.model, INTEGRATION)
         if worlds.shape != (self.num_envs, size):

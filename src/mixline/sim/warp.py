@@ -71,6 +71,7 @@ class WarpBackend:
         self.device = torch.device(device)
         self._wp_device = wp.device_from_torch(self.device)
         self.model, self.num_envs, self.substeps = model, num_envs, substeps
+        self.generation = 0  # bumped whenever the worlds change (as CpuBackend)
         self.state_size = mujoco.mj_stateSize(model, FULL_PHYSICS)
         ncon, nrows = buffer_sizes(model, contacts_per_world)
         self.contacts_per_world, self.rows_per_world = ncon, rows_per_world or nrows
@@ -106,6 +107,7 @@ class WarpBackend:
         self._post(self._m, self._d)
 
     def step(self) -> None:
+        self.generation += 1
         wp = self._wp
         stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.device.type == "cuda" else None
         with wp.ScopedDevice(self._wp_device), wp.ScopedStream(stream) if stream else contextlib.nullcontext():
@@ -147,6 +149,7 @@ class WarpBackend:
 
     def reset_to(self, env_ids, qpos, qvel, ctrl) -> None:
         """Fresh worlds (time 0, no warm start) at the given joint state and controls."""
+        self.generation += 1
         ids, mask = self._select(env_ids)
         with self._wp.ScopedDevice(self._wp_device):
             self._mjw.reset_data(self._m, self._d, reset=mask)
@@ -168,6 +171,7 @@ class WarpBackend:
         return self._states(FULL_PHYSICS)[ids].double().cpu().numpy()
 
     def set_state(self, env_ids, states) -> None:
+        self.generation += 1
         ids, mask = self._select(env_ids)
         states = torch.as_tensor(np.asarray(states), dtype=torch.float32, device=self.device)
         if states.shape != (len(ids), self.state_size):
@@ -185,6 +189,7 @@ class WarpBackend:
         return {"worlds": self._states(INTEGRATION).double().cpu().numpy()}
 
     def restore(self, snap: dict[str, np.ndarray]) -> None:
+        self.generation += 1
         worlds = torch.as_tensor(np.asarray(snap["worlds"]), dtype=torch.float32, device=self.device)
         size = mujoco.mj_stateSize(self.model, INTEGRATION)
         if worlds.shape != (self.num_envs, size):

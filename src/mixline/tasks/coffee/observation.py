@@ -23,10 +23,10 @@ OBS_LAYOUT = {
 
 
 def coffee_observation(q: torch.Tensor, qd: torch.Tensor, q_low: torch.Tensor, q_high: torch.Tensor,
-                       spoon_rel: torch.Tensor, cup_rel: torch.Tensor, spoon_pose: torch.Tensor,
-                       cup_pose: torch.Tensor, clip: float) -> torch.Tensor:
-    """q, qd: (N, 18) both arms (spoon arm first); *_rel: (N, 3); *_pose: (N, 7) pos + quat."""
+                       rel: torch.Tensor, poses: torch.Tensor, clip: float) -> torch.Tensor:
+    """q, qd: (N, 18) both arms (spoon arm first); rel: (N, 2, 3) grasp site minus grip site, spoon
+    then cup; poses: (N, 14) position + quaternion of the spoon, then of the cup."""
     scaled = 2.0 * (q - q_low) / (q_high - q_low) - 1.0
-    obs = torch.cat([scaled[:, :9], scaled[:, 9:], 0.1 * qd[:, :9], spoon_rel, 0.1 * qd[:, 9:], cup_rel,
-                     spoon_pose, cup_pose, q[:, :9], q[:, 9:]], dim=1)
+    qd = 0.1 * qd
+    obs = torch.cat([scaled, qd[:, :9], rel[:, 0], qd[:, 9:], rel[:, 1], poses, q], dim=1)
     return obs.clamp(-clip, clip).to(torch.float32)

@@ -19,6 +19,7 @@ import math
 from collections.abc import Callable
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from mixline.control.grasp import grasp_frame
@@ -40,9 +41,11 @@ FORCE_EXCESS_CLIP = 5.0  # multiples of stir_max_force
 
 _HX, _HY, _HZ = scene.SPOON_HANDLE_HALF
 _CONSTANTS = {  # built once per device (creating tensors from Python lists costs more than the math)
-    "grasp_spoon": grasp_frame("spoon"), "grasp_cup": grasp_frame("cup"), "cup_base": scene.CUP_BASE,
-    # half-extents of each object along the (closing, across, along) axes of `_pads_in_object`
-    "half": [[_HY, _HX + PAD_HALF_X, _HZ + PAD_HALF_Z], [scene.CUP_OUTER_R, scene.CUP_OUTER_R, 0.5 * scene.CUP_HEIGHT]],
+    "grasp_frames": np.stack([grasp_frame("spoon"), grasp_frame("cup")]), "cup_base": scene.CUP_BASE,
+    # half-extents of each object along the (across, closing, along) axes of `_pads_in_object`
+    "half": [[_HX + PAD_HALF_X, _HY, _HZ + PAD_HALF_Z], [scene.CUP_OUTER_R, scene.CUP_OUTER_R, 0.5 * scene.CUP_HEIGHT]],
+    # distance(): the 2 cm doubling applies to the spoon arm only
+    "inner_radius": [0.02, -1.0],
 }
 _DEVICE_CONSTANTS: dict = {}
 
@@ -71,9 +74,7 @@ def distance(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     """(1/(1+d²))², doubled inside 6 cm, doubled again inside 2 cm for the spoon (reference)."""
     d = st.grip_distance  # (N, 2): arm i to object i
     r = (1.0 / (1.0 + d**2)) ** 2
-    r = torch.where(d < 0.06, 2 * r, r)
-    r[:, 0] = torch.where(d[:, 0] < 0.02, 2 * r[:, 0], r[:, 0])
-    return r
+    return r * (1 + (d < 0.06)) * (1 + (d < _const("inner_radius", d)))
 
 
 def reach(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
@@ -85,6 +86,12 @@ def reach(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
 
 def target_grip_rot(st: CoffeeState) -> torch.Tensor:
     """(N, 2, 3, 3) TCP frame each arm should grasp with: `grasp_frame` carried along with the object.
+    Computed once per state (rotation and grasp_pose share it); see `_target_grip_rot`."""
+    return _once(st, "target_grip_rot", _target_grip_rot)
+
+
+def _target_grip_rot(st: CoffeeState) -> torch.Tensor:
+    """(N, 2, 3, 3) target TCP frames.
 
     Spoon: spoon frame @ grasp_frame("spoon") (the spoon's rest frame is the world frame). Cup: it is
     symmetric about its axis, so the frame is grasp_frame("cup") carried by the basis (h, up×h, up),
@@ -94,17 +101,21 @@ def target_grip_rot(st: CoffeeState) -> torch.Tensor:
     up = st.cup_up
     h = st.obj_pos[:, 1] - _const("cup_base", up)
     h = _unit(h - (h * up).sum(-1, keepdim=True) * up)
-    basis = torch.stack([h, torch.cross(up, h, dim=-1), up], dim=-1)
-    return torch.stack([rot[:, 0] @ _const("grasp_spoon", rot), basis @ _const("grasp_cup", rot)], dim=1)
+    basis = torch.stack([rot[:, 0], torch.stack([h, torch.cross(up, h, dim=-1), up], dim=-1)], dim=1)
+    return basis @ _const("grasp_frames", rot)  # (N, 2, 3, 3) @ (2, 3, 3)
+
+
+def _axis_cosines(st: CoffeeState) -> torch.Tensor:
+    """(N, 2 arms, 2): cosines between the TCP's and the target's finger axes (y) and approach
+    axes (z), once per state (rotation and grasp_pose share them)."""
+    return _once(st, "axis_cos", lambda s: (s.grip_rot[..., 1:] * target_grip_rot(s)[..., 1:]).sum(-2))
 
 
 def rotation(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     """0.5·(sgn(a)a² + sgn(b)b²), a = TCP z · target z (approach), b = TCP y · target y (finger
     axis): 1 exactly in the grasp frame of control/grasp.py, per arm."""
-    tgt, cur = target_grip_rot(st), st.grip_rot
-    a = (cur[..., 2] * tgt[..., 2]).sum(-1)
-    b = (cur[..., 1] * tgt[..., 1]).sum(-1)
-    return 0.5 * (a.sign() * a**2 + b.sign() * b**2)
+    c = _axis_cosines(st)
+    return 0.5 * (c * c.abs()).sum(-1)
 
 
 def grasp_pose(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
@@ -114,37 +125,37 @@ def grasp_pose(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     reach kernel is nearly flat in the last centimetre and the rotation kernel (squared cosines) in
     the last 15 degrees, where a hand hovering just off the grasp pose with a slightly turned or
     tilted gripper has its pads beside the handle or on the cup's rim instead of around it."""
-    tgt, cur = target_grip_rot(st), st.grip_rot
-    cos_z = (cur[..., 2] * tgt[..., 2]).sum(-1).clamp(-1.0, 1.0)
-    cos_y = (cur[..., 1] * tgt[..., 1]).sum(-1).abs().clamp(max=1.0)
+    c = _axis_cosines(st)
+    cos_z = c[..., 1].clamp(-1.0, 1.0)
+    cos_y = c[..., 0].abs().clamp(max=1.0)
     e = st.grip_distance + cfg.grasp_pose_lever * (torch.acos(cos_z) + torch.acos(cos_y))
     return 1.0 - torch.tanh(e / cfg.grasp_pose_scale)
 
 
+CLOSING = 1  # index of the closing axis in the coordinates of `_pads_in_object`
+
+
 def _pads_in_object(st: CoffeeState):
     """Pads of each arm in its object's grasp frame, as (N, 2 arms, 2 pads, 3) coordinates
-    (closing axis, across, along), with each object's half-extents (2, 3) along the same axes.
+    (across, closing axis, along), with each object's half-extents (2, 3) along the same axes.
 
-    Spoon: its body frame (y = handle width = closing axis, x = length, z = thickness). Cup: a
+    Spoon: its body frame (x = length, y = handle width = closing axis, z = thickness). Cup: a
     cylinder, so the closing axis is the TCP finger axis made horizontal (⟂ cup axis), `across` the
-    horizontal perpendicular, `along` the cup axis measured from mid-height."""
+    horizontal perpendicular, `along` the cup axis measured from mid-height. Both objects in one
+    batched product."""
     rot, pos, pads = st.obj_rot, st.obj_pos, st.pad_pos
-    sp = (pads[:, 0] - pos[:, 0, None]) @ rot[:, 0]  # (N, 2, 3) in the spoon frame (x, y, z)
-    spoon = sp[..., [1, 0, 2]]
     up = st.cup_up
     u = st.grip_rot[:, 1, :, 1]
     u = _unit(u - (u * up).sum(-1, keepdim=True) * up)
-    axes = torch.stack([u, torch.cross(up, u, dim=-1), up], dim=-1)  # (N, 3, 3) columns
-    mid = pos[:, 1] + 0.5 * scene.CUP_HEIGHT * up
-    cup = (pads[:, 1] - mid[:, None]) @ axes
-    return torch.stack([spoon, cup], dim=1), _const("half", pads)
+    cup_axes = torch.stack([torch.cross(up, u, dim=-1), u, up], dim=-1)  # (N, 3, 3) columns
+    axes = torch.stack([rot[:, 0], cup_axes], dim=1)
+    origin = torch.stack([pos[:, 0], pos[:, 1] + 0.5 * scene.CUP_HEIGHT * up], dim=1)
+    return (pads - origin[:, :, None]) @ axes, _const("half", pads)
 
 
 def _straddle(c: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
     """Left and right pad coordinates `c` (..., 2) on opposite sides of ±(half - margin)."""
-    h = half - AROUND_MARGIN
-    l, r = c[..., 0], c[..., 1]
-    return ((l > h) & (r < -h)) | ((l < -h) & (r > h))
+    return (c.abs() > (half - AROUND_MARGIN)[..., None]).all(-1) & (c.prod(-1) < 0)
 
 
 def around(st: CoffeeState) -> torch.Tensor:
@@ -156,9 +167,9 @@ def around(st: CoffeeState) -> torch.Tensor:
 
 def _around(st: CoffeeState) -> torch.Tensor:
     c, half = _once(st, "pads", _pads_in_object)
-    side = _straddle(c[..., 0], half[:, 0])
-    over = (c[..., 1:].abs() < half[:, None, 1:]).all(2)  # (N, 2 arms, 2 axes): both pads
-    return 0.5 * (over.sum(-1, dtype=torch.float64) + side)
+    side = _straddle(c[..., CLOSING], half[:, CLOSING])
+    over = (c.abs() < half[:, None]).all(2)  # (N, 2 arms, 3 axes): both pads within the extent
+    return 0.5 * (over[..., 0].double() + over[..., 2] + side)
 
 
 def around_term(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
@@ -169,8 +180,8 @@ def finger(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     """Per arm, with the pads fully around the object: how far the fingers have closed from wide
     open (0) onto the object's surface (1); a tenth of that beyond 2 cm from the grasp site."""
     c, half = _once(st, "pads", _pads_in_object)
-    gap = (c[..., 0, 0] - c[..., 1, 0]).abs()
-    closed = ((2 * FINGER_MAX - gap) / (2 * FINGER_MAX - 2 * half[:, 0])).clamp(0, 1)
+    gap = (c[..., 0, CLOSING] - c[..., 1, CLOSING]).abs()
+    closed = ((2 * FINGER_MAX - gap) / (2 * FINGER_MAX - 2 * half[:, CLOSING])).clamp(0, 1)
     near = st.grip_distance < NEAR
     scale = torch.where(near, 1.0, FAR_SCALE)
     return closed * scale * (around(st) >= 1.5)
@@ -354,6 +365,12 @@ def _offsets_tensor(cfg, device) -> torch.Tensor:
 class StageRewards(NamedTuple):
     terms: dict[str, torch.Tensor]  # weighted term -> (N,) float64, summed over the arms
     per_arm: torch.Tensor | None  # (N, 2) float64 reward of each arm (with split_arms), sums to the total
+    total: torch.Tensor  # (N,) float64, the sum of the terms
+
+
+@functools.lru_cache(maxsize=64)
+def _weights(cfg, names: tuple[str, ...], device) -> torch.Tensor:
+    return torch.tensor([weight(cfg, n) for n in names], dtype=torch.float64, device=device)
 
 
 def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = None,
@@ -361,30 +378,39 @@ def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = 
     """Weighted terms of the stage each env works on (`stage` (N,) long, 0..2, 3 = done), zero
     elsewhere, plus the common penalties; with `offset`, the "stage_offset" term of the full task.
     `stages`: the stages whose terms are computed (a stage task needs only its own). `split_arms`:
-    also each arm's reward: its own terms plus half of each scene term."""
+    also each arm's reward: its own terms plus half of each scene term.
+
+    The terms are stacked and weighted in a few batched ops (a handful of small torch ops per term
+    cost more than the physics they score, docs/RESULTS.md)."""
     ctx = ctx or {}
-    terms: dict[str, torch.Tensor] = {}
-    arms = None
     multi = len(stages) > 1  # a stage task works on one stage only: no mask
-
-    def add(name, v):
-        nonlocal arms
-        if split_arms:
-            part = v if v.dim() == 2 else 0.5 * v[:, None].expand(-1, 2)
-            arms = part if arms is None else arms + part
-        v = v.sum(1) if v.dim() == 2 else v
-        terms[name] = terms[name] + v if name in terms else v
-
-    for k in stages:
-        mask = stage == k if multi else None
-        for name in STAGE_TERMS[k]:
+    groups = [(STAGE_TERMS[k], stage == k if multi else None) for k in stages] + [(COMMON_TERMS, None)]
+    arm_names, arm_blocks, scene_names, scene_blocks = [], [], [], []
+    for names, mask in groups:
+        arm, scene_ = [], []
+        for name in names:
             if weight(cfg, name) == 0:  # switched off: not computed, not reported
                 continue
-            v = weight(cfg, name) * TERMS[name].fn(st, cfg, ctx)
-            add(name, v * (mask if v.dim() == 1 else mask[:, None]) if mask is not None else v)
-    for name in COMMON_TERMS:
-        if weight(cfg, name) != 0:
-            add(name, weight(cfg, name) * TERMS[name].fn(st, cfg, ctx))
+            v = TERMS[name].fn(st, cfg, ctx)
+            (arm if v.dim() == 2 else scene_).append((name, v))
+        for part, out_names, blocks, dims in ((arm, arm_names, arm_blocks, 2), (scene_, scene_names, scene_blocks, 1)):
+            if not part:
+                continue
+            names_k = tuple(n for n, _ in part)
+            w = _weights(cfg, names_k, stage.device)
+            if mask is not None:
+                w = w * mask.view(-1, *[1] * dims)
+            blocks.append(torch.stack([v for _, v in part], dim=-1) * w)
+            out_names.extend(names_k)
     if offset:
-        add("stage_offset", _offsets_tensor(cfg, stage.device)[stage.clamp(0, 3)])
-    return StageRewards(terms, arms)
+        scene_blocks.append(_offsets_tensor(cfg, stage.device)[stage.clamp(0, 3)][:, None])
+        scene_names.append("stage_offset")
+    n = stage.shape[0]
+    arms = torch.cat(arm_blocks, -1) if arm_blocks else st.actions.new_zeros((n, 2, 0), dtype=torch.float64)
+    scene_ = torch.cat(scene_blocks, -1) if scene_blocks else arms.new_zeros((n, 0))
+    flat = torch.cat([arms.sum(1), scene_], 1)  # (N, K) each term summed over the arms
+    terms: dict[str, torch.Tensor] = {}
+    for name, col in zip(arm_names + scene_names, flat.unbind(1)):
+        terms[name] = terms[name] + col if name in terms else col  # a term of two stages: one entry
+    per_arm = arms.sum(-1) + 0.5 * scene_.sum(-1, keepdim=True) if split_arms else None
+    return StageRewards(terms, per_arm, flat.sum(1))

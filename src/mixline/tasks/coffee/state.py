@@ -5,14 +5,30 @@ dimension N. Arm index 0 = spoon arm, 1 = cup arm; object index 0 = spoon, 1 = c
 """
 from __future__ import annotations
 
-from functools import cached_property
-
 import torch
 
 from mixline.sim import scene
 
 ARM_PREFIX = scene.ARMS
 OBJECTS = ("spoon", "cup")
+
+
+class cached_property:  # noqa: N801 (named after functools')
+    """functools.cached_property without its per-access lock (Python < 3.12 takes an RLock on
+    every first access; a state is read by one thread, and ~30 fields a step add up)."""
+
+    def __init__(self, fn):
+        self.fn = fn
+        self.__doc__ = fn.__doc__
+
+    def __set_name__(self, owner, name):
+        self.name = name
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.fn(obj)  # later reads find the instance attribute
+        return value
 
 
 class CoffeeState:
@@ -36,28 +52,33 @@ class CoffeeState:
         self.actions = actions
         self.q_low, self.q_high = reader.q_low, reader.q_high
 
-    # One gather per backend buffer (sites, frames, contact forces); the fields are views into it.
+    # One gather per backend buffer (positions, velocities, sites, frames, contact sensors); the
+    # fields are views into it.
+    _qpos = cached_property(lambda s: s._b.qpos[:, s._r.qpos_idx])  # (N, 18 + 14): arms, objects
+    _qvel = cached_property(lambda s: s._b.qvel[:, s._r.qvel_idx])  # (N, 18 + 6): arms, objects
     _site_pos = cached_property(lambda s: s._b.site_xpos[:, s._r.site_ids])  # (N, 10, 3)
     _frame = cached_property(lambda s: s._b.site_xmat[:, s._r.frame_ids].view(-1, 4, 3, 3))
-    _force = cached_property(lambda s: torch.linalg.vector_norm(s._b.sensordata[:, s._r.force_idx], dim=-1))
+    _sensor = cached_property(lambda s: s._b.sensordata[:, s._r.sensor_idx])  # (N, 10, 4): found, force
+    _force = cached_property(lambda s: torch.linalg.vector_norm(s._sensor[..., 1:], dim=-1))
 
-    q = cached_property(lambda s: s._b.qpos[:, s._r.q_adr])
-    qd = cached_property(lambda s: s._b.qvel[:, s._r.qd_adr])
+    q = cached_property(lambda s: s._qpos[:, :18])
+    qd = cached_property(lambda s: s._qvel[:, :18])
     grip_pos = cached_property(lambda s: s._site_pos[:, 0:2])
     grip_rot = cached_property(lambda s: s._frame[:, 0:2])
     pad_pos = cached_property(lambda s: s._site_pos[:, 2:6].unflatten(1, (2, 2)))
     grasp_pos = cached_property(lambda s: s._site_pos[:, 6:8])
     # (N, 2) arm i's TCP to object i's grasp site: reach terms and the in-hand test share it
     grip_distance = cached_property(lambda s: torch.linalg.vector_norm(s.grip_pos - s.grasp_pos, dim=-1))
-    _obj = cached_property(lambda s: s._b.qpos[:, s._r.obj_qpos])  # (N, 2, 7)
+    obj_pose = cached_property(lambda s: s._qpos[:, 18:])  # (N, 14): spoon pos + quat, cup pos + quat
+    _obj = cached_property(lambda s: s.obj_pose.view(-1, 2, 7))
     obj_pos = cached_property(lambda s: s._obj[..., :3])
     obj_quat = cached_property(lambda s: s._obj[..., 3:])
     obj_rot = cached_property(lambda s: s._frame[:, 2:4])  # grasp sites carry their body's frame
-    obj_lin_vel = cached_property(lambda s: s._b.qvel[:, s._r.obj_dof])
-    obj_height = cached_property(lambda s: s._b.qpos[:, s._r.obj_z] - s._r.rest_z)
+    obj_lin_vel = cached_property(lambda s: s._qvel[:, 18:].view(-1, 2, 3))
+    obj_height = cached_property(lambda s: s._obj[..., 2] - s._r.rest_z)
     spoon_tip = cached_property(lambda s: s._site_pos[:, 8])
     cup_rim = cached_property(lambda s: s._site_pos[:, 9])
-    finger_contact = cached_property(lambda s: s._b.sensordata[:, s._r.finger_cols] > 0)
+    finger_contact = cached_property(lambda s: s._sensor[:, 0:4, 0].unflatten(1, (2, 2)) > 0)
     finger_force = cached_property(lambda s: s._force[:, 0:4].unflatten(1, (2, 2)))
     arm_table_force = cached_property(lambda s: s._force[:, 4:6])
     arm_other_object_force = cached_property(lambda s: s._force[:, 6:8])
@@ -106,18 +127,20 @@ class StateReader:
         # site rows of CoffeeState._site_pos: grip (2), pads (2 x 2), grasp (2), spoon tip, cup rim
         self.site_ids = t(grip + pads + grasp + [s["spoon_tip"], s["cup_rim"]])
         self.frame_ids = t(grip + grasp)  # CoffeeState._frame: grip (2), grasp (2)
-        self.obj_qpos = torch.stack([idx.spoon_qpos, idx.cup_qpos]).to(dev)  # (2, 7)
-        self.obj_z = self.obj_qpos[:, 2]
-        # linear-velocity dofs of the two free joints (2, 3)
-        self.obj_dof = torch.stack([idx.spoon_dof0, idx.cup_dof0]).to(dev)[:, None] + torch.arange(3, device=dev)
+        # qpos columns of CoffeeState._qpos: the arms' joints, then both free joints (2 x 7)
+        obj_qpos = torch.stack([idx.spoon_qpos, idx.cup_qpos]).to(dev)
+        self.qpos_idx = torch.cat([q_adr, obj_qpos.reshape(-1)])
+        # qvel columns of CoffeeState._qvel: the arms' dofs, then the linear-velocity dofs of both
+        # free joints (2 x 3)
+        obj_dof = torch.stack([idx.spoon_dof0, idx.cup_dof0]).to(dev)[:, None] + torch.arange(3, device=dev)
+        self.qvel_idx = torch.cat([qd_adr, obj_dof.reshape(-1)])
         force = lambda name: idx.sensors[f"contact/{name}"].start
         fingers = [force(f"{a}{side}_{o}") for a, o in zip(ARM_PREFIX, OBJECTS) for side in ("left", "right")]
-        self.finger_cols = t(fingers).view(2, 2)
-        # force rows of CoffeeState._force: fingers (2 x 2), arm-table (2), arm-other object (2),
+        # sensor rows of CoffeeState._sensor: fingers (2 x 2), arm-table (2), arm-other object (2),
         # arm-arm, spoon-cup; each sensor's layout is (found, fx, fy, fz)
         starts = t(fingers + [force(f"{a}table") for a in ARM_PREFIX]
                    + [force(f"{ARM_PREFIX[0]}cup"), force(f"{ARM_PREFIX[1]}spoon"), force("arm_arm"), force("spoon_cup")])
-        self.force_idx = starts.unsqueeze(-1) + torch.arange(1, 4, device=dev)
+        self.sensor_idx = starts.unsqueeze(-1) + torch.arange(4, device=dev)
 
     def read(self, actions: torch.Tensor) -> CoffeeState:
         return CoffeeState(self, actions)

@@ -56,9 +56,6 @@ class CoffeeTask(Task):
         self.finger_cols = torch.tensor([7, 8, 16, 17], device=dev)
         self.elbow_cols = torch.tensor([3, 12], device=dev)  # joint 4 of each arm
         self.revolute = torch.tensor(([1.0] * 7 + [0.0] * 2) * 2, dtype=torch.float64, device=dev)
-        self.obs_sites = torch.tensor([[i.sites["spoon_grasp"], i.sites["cup_grasp"]],
-                                       [i.sites["spoon_arm/grip"], i.sites["cup_arm/grip"]]], device=dev)
-        self.object_qpos = torch.cat([i.spoon_qpos, i.cup_qpos]).to(dev)
         n = backend.num_envs
         self.progress = success.Progress(n, dev)
         self.unheld = torch.zeros(n, dtype=torch.long, device=dev)
@@ -70,10 +67,12 @@ class CoffeeTask(Task):
             raise ConfigError(f"state bank '{cfg.state_bank}' holds {self.bank.targets.shape[1]} joint targets, "
                               f"this task has {ACTION_DIM}")
         self.reader = StateReader(i, backend, self.q_adr, self.qd_adr, self.q_low, self.q_high, self.rest_z)
+        self.object_qpos = self.reader.qpos_idx[ACTION_DIM:]  # spoon, then cup free joint (2 x 7)
         # auto gripper: the close/open decision of each arm, taken from the state `evaluate` just read
         # (the state the next action starts from), recomputed only for worlds replaced since
         self._grip_ready = torch.zeros((n, 2), dtype=torch.bool, device=dev)
         self._grip_stale = torch.ones(n, dtype=torch.bool, device=dev)
+        self._evaluated = (-1, None)  # (backend generation, CoffeeState) of the last evaluate
 
     def passive_actions(self) -> torch.Tensor | None:
         if self.cfg.gripper != "auto":
@@ -153,12 +152,13 @@ class CoffeeTask(Task):
 
     # -- observation ------------------------------------------------------------------------
     def observe(self) -> torch.Tensor:
-        b = self.backend
-        # Object grasp sites minus gripper sites, spoon then cup, in one gather.
-        rel = b.site_xpos[:, self.obs_sites[0]] - b.site_xpos[:, self.obs_sites[1]]
-        poses = b.qpos[:, self.object_qpos]
-        obs = coffee_observation(b.qpos[:, self.q_adr], b.qvel[:, self.qd_adr], self.q_low, self.q_high,
-                                 rel[:, 0], rel[:, 1], poses[:, :7], poses[:, 7:], self.cfg.obs_clip)
+        # The state `evaluate` read this step if the worlds have not changed since (its gathers serve
+        # both), else a fresh read.
+        gen, st = self._evaluated
+        if gen != self.backend.generation:
+            st = self.state()
+        obs = coffee_observation(st.q, st.qd, self.q_low, self.q_high, st.grasp_pos - st.grip_pos,
+                                 st.obj_pose, self.cfg.obs_clip)
         if not self.cfg.observe_stage:
             return obs
         stage = self.progress.stage_reached.clamp(max=NUM_STAGES - 1)
@@ -195,6 +195,7 @@ class CoffeeTask(Task):
     def evaluate(self) -> StepResult:
         n, c, prog = self.backend.num_envs, self.cfg, self.progress
         st = self.state()
+        self._evaluated = (self.backend.generation, st)
         fails = self.failures(st)
         self.time_seen.copy_(self.backend.time)
         failure = torch.stack(list(fails.values()), 1).any(1)
@@ -202,6 +203,8 @@ class CoffeeTask(Task):
         full = c.stage == "full"
         stage = prog.stage_reached.clamp(max=2) if full else torch.full_like(prog.stage_reached, STAGES[c.stage])
         need = {STAGES[c.stage]} if not full else {0, 1, 2}
+        # on(k): the envs that work on stage k, a mask for the full task and a constant otherwise
+        on = (lambda k: stage == k) if full else (lambda k: k == STAGES[c.stage])
         extras = {}
         now = torch.zeros(n, dtype=torch.bool, device=self.device)
         if 0 in need:
@@ -210,25 +213,26 @@ class CoffeeTask(Task):
             # freeze an arm under the wait rule of a chained policy.
             lifted = success.arm_lifted_and_held(st, c.lift_height) & ~failure[:, None]
             extras["grasp_lift_now"] = lifted.all(1)
-            extras["subgoal"] = lifted & (stage == 0)[:, None]
-            now = torch.where(stage == 0, extras["grasp_lift_now"], now)
+            extras["subgoal"] = lifted & on(0)[:, None] if full else lifted
+            now = _where(on(0), extras["grasp_lift_now"], now)
         if need & {1, 2}:
             extras["insert_now"] = success.inserted(st, c.insert_depth, c.upright_deg) & ~failure
-            now = torch.where(stage == 1, extras["insert_now"], now)
-        held_long = prog.hold(now & (stage < 2), c.success_hold_steps)
+            now = _where(on(1), extras["insert_now"], now)
+        held_long = prog.hold(now & (stage < 2) if full else now, c.success_hold_steps)
         done = held_long
         # Reward context (before stage_reached advances: this step pays for the stage worked on).
         ctx = {"fall": fails["dropped"] | fails["cup_tipped"] | fails["ejected"]}
         if 2 in need:
-            stirring = extras["insert_now"] & (st.spoon_cup_force < c.stir_max_force) & (stage == 2)
+            stirring = extras["insert_now"] & (st.spoon_cup_force < c.stir_max_force)
+            stirring = stirring & on(2) if full else stirring
             kept, swept = stirring & prog.was_stirring, prog.stir_angle.abs()
             extras["stir_turns"] = prog.stir(st, stirring)
             ctx["stir_delta"] = torch.where(kept, prog.stir_angle.abs() - swept, 0.0)
             ctx["stir_turns"] = extras["stir_turns"]
-            done = torch.where(stage == 2, extras["stir_turns"] >= c.stir_turns, held_long)
+            done = _where(on(2), extras["stir_turns"] >= c.stir_turns, held_long)
         reward_stage = torch.where(prog.stage_reached >= 3, 3, stage) if full else stage
-        terms, per_arm = rewards.stage_rewards(st, c, reward_stage, ctx, stages=sorted(need), offset=full,
-                                               split_arms=c.group_rewards)
+        terms, per_arm, total = rewards.stage_rewards(st, c, reward_stage, ctx, stages=sorted(need), offset=full,
+                                                      split_arms=c.group_rewards)
         if per_arm is not None:
             extras["group_reward"] = per_arm.float()  # (N, 2) in action_groups order
         if full:
@@ -237,11 +241,11 @@ class CoffeeTask(Task):
             prog.stage_reached = prog.stage_reached + done.long()
             succeeded = prog.stage_reached >= 3
         else:
-            prog.stage_reached = torch.where(done, stage + 1, prog.stage_reached)
-            succeeded = prog.stage_reached > stage
-        terminated = failure | (succeeded & c.terminate_on_success)
-        truncated = succeeded & c.truncate_on_success if c.truncate_on_success else None
-        reward = torch.stack(list(terms.values())).sum(0).float()
+            prog.stage_reached = torch.where(done, STAGES[c.stage] + 1, prog.stage_reached)
+            succeeded = prog.stage_reached > STAGES[c.stage]
+        terminated = failure | succeeded if c.terminate_on_success else failure
+        truncated = succeeded if c.truncate_on_success else None
+        reward = total.float()
         if c.gripper == "auto":
             self._grip_ready = self._gripper_ready(st)
             self._grip_stale.zero_()
@@ -249,3 +253,8 @@ class CoffeeTask(Task):
                        **{f"failure/{k}": v for k, v in fails.items()}})
         return StepResult(reward=reward, terminated=terminated, success=succeeded, terms=terms, extras=extras,
                           truncated=truncated)
+
+
+def _where(cond, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """torch.where for a mask, or the plain choice for a constant condition (stage tasks)."""
+    return torch.where(cond, a, b) if isinstance(cond, torch.Tensor) else (a if cond else b)
