@@ -149,3 +149,27 @@ def test_all_coffee_tasks_share_the_interface(name):
     e = mixline.make_env(name, num_envs=2)
     assert e.reset().shape == (2, 74) and e.action_dim == 18
     e.close()
+
+
+def test_observation_reuses_the_step_state_only_while_the_worlds_are_unchanged():
+    """observe() serves the state evaluate() read this step, never one the worlds have moved on
+    from (a step or a state change outside env.step)."""
+    env = mixline.make_env("coffee/grasp_lift", num_envs=4, seed=0, num_threads=1)
+    env.reset()
+    obs, *_ = env.step(torch.zeros(4, 18))
+    assert torch.equal(env.task.observe(), obs)
+
+    def fresh():
+        env.task._evaluated = (-1, None)  # forget the step's state: read the worlds anew
+        return env.task.observe()
+
+    env.task.apply_actions(torch.ones(4, 18))
+    env.backend.step()  # the worlds move without an evaluate
+    moved = env.task.observe()
+    assert not torch.equal(moved, obs)
+    assert torch.equal(moved, fresh())
+    env.step(torch.zeros(4, 18))
+    env.set_physics_state([1], env.get_physics_state([0]))
+    after = env.task.observe()
+    assert torch.equal(after[1], after[0])
+    assert torch.equal(after, fresh())
