@@ -48,6 +48,7 @@ class BatchedEnv:
     def seed(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
 
+    @torch.no_grad()
     def reset(self, seed: int | None = None) -> torch.Tensor:
         if seed is not None:
             self.seed(seed)
@@ -60,6 +61,7 @@ class BatchedEnv:
         self.last_info = None
         return self._obs.clone()
 
+    @torch.no_grad()  # nothing here is differentiated; skipping autograd bookkeeping is cheaper
     def step(self, actions: torch.Tensor):
         if self._obs is None:
             raise RuntimeError("call reset() before step()")

@@ -54,7 +54,7 @@ class CoffeeTask(Task):
         self.default_qpos = q0
         self.targets = self.home_q.repeat(backend.num_envs, 1)
         self.finger_cols = torch.tensor([7, 8, 16, 17], device=dev)
-        self.elbow_cols = torch.tensor([3, 12], device=dev)  # joint 4 of each arm
+        self.elbow_limit = self.q_high[[3, 12]] - cfg.elbow_singularity_margin  # joint 4 of each arm
         self.revolute = torch.tensor(([1.0] * 7 + [0.0] * 2) * 2, dtype=torch.float64, device=dev)
         n = backend.num_envs
         self.progress = success.Progress(n, dev)
@@ -189,7 +189,7 @@ class CoffeeTask(Task):
         }
 
     def unsafe_pose(self, st: CoffeeState) -> torch.Tensor:
-        elbow = st.q[:, self.elbow_cols] > self.q_high[self.elbow_cols] - self.cfg.elbow_singularity_margin
+        elbow = st.q.view(-1, 2, 9)[:, :, 3] > self.elbow_limit  # joint 4 of each arm
         return elbow.any(1) | (st.grip_pos[..., 2] < 0.0).any(1)
 
     def evaluate(self) -> StepResult:
