@@ -44,6 +44,8 @@ _CONSTANTS = {  # built once per device (creating tensors from Python lists cost
     "grasp_frames": np.stack([grasp_frame("spoon"), grasp_frame("cup")]), "cup_base": scene.CUP_BASE,
     # half-extents of each object along the (across, closing, along) axes of `_pads_in_object`
     "half": [[_HX + PAD_HALF_X, _HY, _HZ + PAD_HALF_Z], [scene.CUP_OUTER_R, scene.CUP_OUTER_R, 0.5 * scene.CUP_HEIGHT]],
+    # finger(): pad gap from wide open to closed on the object, per object
+    "finger_travel": [2 * FINGER_MAX - 2 * _HY, 2 * FINGER_MAX - 2 * scene.CUP_OUTER_R],
     # distance(): the 2 cm doubling applies to the spoon arm only
     "inner_radius": [0.02, -1.0],
 }
@@ -73,7 +75,7 @@ def _unit(v: torch.Tensor) -> torch.Tensor:
 def distance(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     """(1/(1+d²))², doubled inside 6 cm, doubled again inside 2 cm for the spoon (reference)."""
     d = st.grip_distance  # (N, 2): arm i to object i
-    r = (1.0 / (1.0 + d**2)) ** 2
+    r = (d**2 + 1.0).reciprocal() ** 2
     return r * (1 + (d < 0.06)) * (1 + (d < _const("inner_radius", d)))
 
 
@@ -81,7 +83,7 @@ def reach(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     """1 - tanh(d / reach_scale) per arm: a slope over the whole approach. The reference kernel
     above is flat between the home pose (TCP 11-16 cm from the grasp sites) and its 6 cm step
     (0.95 vs 0.99), so alone it gives PPO nothing to climb there."""
-    return 1.0 - torch.tanh(st.grip_distance / cfg.reach_scale)
+    return torch.rsub(torch.tanh(st.grip_distance / cfg.reach_scale), 1.0)
 
 
 def target_grip_rot(st: CoffeeState) -> torch.Tensor:
@@ -129,7 +131,7 @@ def grasp_pose(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     cos_z = c[..., 1].clamp(-1.0, 1.0)
     cos_y = c[..., 0].abs().clamp(max=1.0)
     e = st.grip_distance + cfg.grasp_pose_lever * (torch.acos(cos_z) + torch.acos(cos_y))
-    return 1.0 - torch.tanh(e / cfg.grasp_pose_scale)
+    return torch.rsub(torch.tanh(e / cfg.grasp_pose_scale), 1.0)
 
 
 CLOSING = 1  # index of the closing axis in the coordinates of `_pads_in_object`
@@ -181,7 +183,7 @@ def finger(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     open (0) onto the object's surface (1); a tenth of that beyond 2 cm from the grasp site."""
     c, half = _once(st, "pads", _pads_in_object)
     gap = (c[..., 0, CLOSING] - c[..., 1, CLOSING]).abs()
-    closed = ((2 * FINGER_MAX - gap) / (2 * FINGER_MAX - 2 * half[:, CLOSING])).clamp(0, 1)
+    closed = (torch.rsub(gap, 2 * FINGER_MAX) / _const("finger_travel", gap)).clamp(0, 1)
     near = st.grip_distance < NEAR
     scale = torch.where(near, 1.0, FAR_SCALE)
     return closed * scale * (around(st) >= 1.5)
@@ -208,13 +210,13 @@ def insert_approach(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     stage-2 start (objects lifted apart, tip ~0.6 m from the cup axis) insert_xy is flat (~0.002)."""
     entry = st.cup_rim + cfg.insert_entry_height * st.cup_up
     e = torch.linalg.vector_norm(st.spoon_tip - entry, dim=-1)
-    return 1.0 - torch.tanh(e / cfg.insert_approach_scale)
+    return torch.rsub(torch.tanh(e / cfg.insert_approach_scale), 1.0)
 
 
 def insert_xy(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
     """1/(1+(ρ/R)²): ρ = horizontal distance of the spoon tip from the cup axis, R the inner radius
     (scaled to the cup: a kernel in metres would be flat over the whole workspace)."""
-    return 1.0 / (1.0 + (_radial(st) / scene.CUP_INNER_R) ** 2)
+    return ((_radial(st) / scene.CUP_INNER_R) ** 2 + 1.0).reciprocal()
 
 
 def insert_align(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
