@@ -2,6 +2,7 @@
 exact checkpoint/resume, and a training run that must improve on a tiny problem."""
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -185,6 +186,24 @@ def test_hold_rule_freezes_the_arm_that_reached_its_subgoal():
     off = WaitSchedule(WaitConfig(mode="off", phases=(WaitPhase("a", ("a",)),)), groups, 4, None, "cpu")
     act, _ = off.masks(sub, 3)
     assert bool((act == 1).all())  # ablation: every arm always acts, no phases
+
+
+def test_a_task_without_action_groups_acts_and_learns_with_every_action():
+    """Locomotion tasks have no arms: every action dim is applied and trained (a mask of zeros
+    would leave the robot limp and the policy untrained)."""
+    wait = WaitSchedule(WaitConfig(), {}, 3, None, "cpu")
+    act, loss = wait.masks(None, 2)
+    assert act.tolist() == [[1, 1, 1]] * 2 and loss.tolist() == [[1, 1, 1]] * 2
+
+
+def test_ppo_on_a_locomotion_task_moves_the_policy(tmp_path):
+    from mixline.cli import main
+
+    run_dir = tmp_path / "ant"
+    assert main(["train", "--task", "locomotion/ant", "--preset", "smoke", "--run-dir", str(run_dir), "--quiet",
+                 "--set", "run.max_iterations=3"]) == 0
+    rows = [json.loads(line) for line in (run_dir / "history.jsonl").read_text().splitlines()]
+    assert all(r["ppo/kl"] > 0 for r in rows)  # the actor is updated every iteration
 
 
 def test_phase_advances_on_success_rate_or_budget():

@@ -72,6 +72,9 @@ class WaitSchedule:
     def __init__(self, cfg: WaitConfig, groups: dict[str, list[int]], action_dim: int,
                  passive: torch.Tensor | None, device):
         self.cfg = cfg
+        # A task without action groups (e.g. locomotion) is one group of all its actions: without it
+        # no action would be applied or trained.
+        groups = groups or {"all": list(range(action_dim))}
         self.groups = groups
         names = list(groups)
         phases = cfg.phases if cfg.mode == "on" and cfg.phases else (WaitPhase("all", tuple(names)),)
