@@ -22,8 +22,8 @@ tasks:
     ppo: {credit: per_arm}
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true}
     wait: {phases: []}
-  # Gymnasium locomotion (issue 7): 1M env steps = 489 iterations of 64 x 32. A first setting, not
-  # yet measured against the CleanRL/SB3 figures (docs/RESULTS.md).
+  # Gymnasium locomotion (issue 7): 1M env steps = 489 iterations of 64 x 32. Measured (2 seeds,
+  # docs/RESULTS.md): Humanoid above CleanRL's 1M-step figure, Ant far below SB3's (open).
   locomotion/ant: &locomotion
     run: {max_iterations: 489, max_minutes: 0, stop_success: 0}
     ppo: {init_log_std: 0.0, epochs: 10, minibatches: 8, reward_scale: 0.1}
