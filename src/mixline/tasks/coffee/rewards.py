@@ -375,6 +375,15 @@ def _weights(cfg, names: tuple[str, ...], device) -> torch.Tensor:
     return torch.tensor([weight(cfg, n) for n in names], dtype=torch.float64, device=device)
 
 
+def _weighted_block(cfg, part: list, mask: torch.Tensor | None, device) -> torch.Tensor:
+    """The unweighted terms `part` [(name, (N,) or (N, 2))] stacked on a last axis and weighted,
+    zeroed where `mask` is false."""
+    w = _weights(cfg, tuple(n for n, _ in part), device)
+    if mask is not None:
+        w = w * mask.view(-1, *[1] * part[0][1].dim())
+    return torch.stack([v for _, v in part], dim=-1) * w
+
+
 def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = None,
                   stages=(0, 1, 2), offset: bool = False, split_arms: bool = False) -> StageRewards:
     """Weighted terms of the stage each env works on (`stage` (N,) long, 0..2, 3 = done), zero
@@ -395,15 +404,10 @@ def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = 
                 continue
             v = TERMS[name].fn(st, cfg, ctx)
             (arm if v.dim() == 2 else scene_).append((name, v))
-        for part, out_names, blocks, dims in ((arm, arm_names, arm_blocks, 2), (scene_, scene_names, scene_blocks, 1)):
-            if not part:
-                continue
-            names_k = tuple(n for n, _ in part)
-            w = _weights(cfg, names_k, stage.device)
-            if mask is not None:
-                w = w * mask.view(-1, *[1] * dims)
-            blocks.append(torch.stack([v for _, v in part], dim=-1) * w)
-            out_names.extend(names_k)
+        for part, out_names, blocks in ((arm, arm_names, arm_blocks), (scene_, scene_names, scene_blocks)):
+            if part:
+                blocks.append(_weighted_block(cfg, part, mask, stage.device))
+                out_names.extend(n for n, _ in part)
     if offset:
         scene_blocks.append(_offsets_tensor(cfg, stage.device)[stage.clamp(0, 3)][:, None])
         scene_names.append("stage_offset")

@@ -203,8 +203,6 @@ class CoffeeTask(Task):
         full = c.stage == "full"
         stage = prog.stage_reached.clamp(max=2) if full else torch.full_like(prog.stage_reached, STAGES[c.stage])
         need = {STAGES[c.stage]} if not full else {0, 1, 2}
-        # on(k): the envs that work on stage k, a mask for the full task and a constant otherwise
-        on = (lambda k: stage == k) if full else (lambda k: k == STAGES[c.stage])
         extras = {}
         now = torch.zeros(n, dtype=torch.bool, device=self.device)
         if 0 in need:
@@ -213,23 +211,22 @@ class CoffeeTask(Task):
             # freeze an arm under the wait rule of a chained policy.
             lifted = success.arm_lifted_and_held(st, c.lift_height) & ~failure[:, None]
             extras["grasp_lift_now"] = lifted.all(1)
-            extras["subgoal"] = lifted & on(0)[:, None] if full else lifted
-            now = _where(on(0), extras["grasp_lift_now"], now)
+            extras["subgoal"] = lifted & (stage == 0)[:, None]
+            now = torch.where(stage == 0, extras["grasp_lift_now"], now)
         if need & {1, 2}:
             extras["insert_now"] = success.inserted(st, c.insert_depth, c.upright_deg) & ~failure
-            now = _where(on(1), extras["insert_now"], now)
-        held_long = prog.hold(now & (stage < 2) if full else now, c.success_hold_steps)
+            now = torch.where(stage == 1, extras["insert_now"], now)
+        held_long = prog.hold(now & (stage < 2), c.success_hold_steps)
         done = held_long
         # Reward context (before stage_reached advances: this step pays for the stage worked on).
         ctx = {"fall": fails["dropped"] | fails["cup_tipped"] | fails["ejected"]}
         if 2 in need:
-            stirring = extras["insert_now"] & (st.spoon_cup_force < c.stir_max_force)
-            stirring = stirring & on(2) if full else stirring
+            stirring = extras["insert_now"] & (st.spoon_cup_force < c.stir_max_force) & (stage == 2)
             kept, swept = stirring & prog.was_stirring, prog.stir_angle.abs()
             extras["stir_turns"] = prog.stir(st, stirring)
             ctx["stir_delta"] = torch.where(kept, prog.stir_angle.abs() - swept, 0.0)
             ctx["stir_turns"] = extras["stir_turns"]
-            done = _where(on(2), extras["stir_turns"] >= c.stir_turns, held_long)
+            done = torch.where(stage == 2, extras["stir_turns"] >= c.stir_turns, held_long)
         reward_stage = torch.where(prog.stage_reached >= 3, 3, stage) if full else stage
         terms, per_arm, total = rewards.stage_rewards(st, c, reward_stage, ctx, stages=sorted(need), offset=full,
                                                       split_arms=c.group_rewards)
@@ -253,8 +250,3 @@ class CoffeeTask(Task):
                        **{f"failure/{k}": v for k, v in fails.items()}})
         return StepResult(reward=reward, terminated=terminated, success=succeeded, terms=terms, extras=extras,
                           truncated=truncated)
-
-
-def _where(cond, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """torch.where for a mask, or the plain choice for a constant condition (stage tasks)."""
-    return torch.where(cond, a, b) if isinstance(cond, torch.Tensor) else (a if cond else b)
