@@ -27,6 +27,30 @@ def test_smoke_ablation_trains_every_cell_and_reports(tmp_path, monkeypatch, cap
             assert f"| {task} | {algo} | 2 |" in md
             for s in (0, 1):
                 assert (tmp_path / "abl" / task.replace("/", "_") / algo / f"s{s}" / "done.json").is_file()
+    for label in ("success", "spoon_arm sub-goal", "cup_arm sub-goal", "return"):  # coffee: every metric
+        assert f"| coffee/grasp_lift | ppo_cql | 2 | {label} " in md
+    assert "| locomotion/ant | ppo | 2 | return " in md and "| locomotion/ant | ppo | 2 | success" not in md
     assert (tmp_path / "abl" / "ablation.png").stat().st_size > 10_000
     assert main(args) == 0  # everything cached: no run again
     assert "[ablation]" not in capsys.readouterr().err
+
+
+def test_overrides_reach_only_their_task_and_algo():
+    from mixline.commands.ablation import run_overrides
+    tasks, algos = ["locomotion/ant", "coffee/grasp_lift"], ["ppo", "ppo_cql"]
+    o = run_overrides(["run.num_envs=2"], ["coffee/grasp_lift:run.max_iterations=9"],
+                      ["coffee/grasp_lift=data/expert"], tasks, algos)
+    assert o["locomotion/ant", "ppo"] == o["locomotion/ant", "ppo_cql"] == ["run.num_envs=2"]
+    assert o["coffee/grasp_lift", "ppo"] == ["run.num_envs=2", "run.max_iterations=9"]
+    assert o["coffee/grasp_lift", "ppo_cql"] == ["run.num_envs=2", "run.max_iterations=9",
+                                                 "ppo.cql_dataset=data/expert"]
+    assert run_overrides([], ["ant:ppo.lr=1e-4"], [], tasks, algos)["locomotion/ant", "ppo"] == ["ppo.lr=1e-4"]
+
+
+@pytest.mark.parametrize("task_sets, datasets", [(["humanoid:run.seed=1"], []), (["ant"], []),
+                                                 ([], ["coffee/grasp_lift"]), ([], ["walker=x"])])
+def test_overrides_for_a_task_not_ablated_or_malformed_are_refused(task_sets, datasets):
+    from mixline.commands.ablation import run_overrides
+    from mixline.config import ConfigError
+    with pytest.raises(ConfigError, match="must be --(task-set|dataset)"):
+        run_overrides([], task_sets, datasets, ["locomotion/ant", "coffee/grasp_lift"], ["ppo", "ppo_cql"])

@@ -22,10 +22,14 @@ tasks:
     ppo: {credit: per_arm}
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true}
     wait: {phases: []}
-  # Gymnasium locomotion (issue 7): 1M env steps = 489 iterations of 64 x 32. Measured (2 seeds,
-  # docs/RESULTS.md): Humanoid above CleanRL's 1M-step figure, Ant far below SB3's (open).
-  locomotion/ant: &locomotion
+  # Gymnasium locomotion (issue 7): 1M env steps = 489 iterations of 64 x 32 (measured: docs/RESULTS.md).
+  locomotion/humanoid: &locomotion
     run: {max_iterations: 489, max_minutes: 0, stop_success: 0}
     ppo: {init_log_std: 0.0, epochs: 10, minibatches: 8, reward_scale: 0.1}
     wait: {phases: []}
-  locomotion/humanoid: *locomotion
+  # Ant pays 0.5·|a|² per step against a healthy reward of 1: with the initial std of 1 the control
+  # cost alone (~2 per step) outweighs staying alive, so ending an episode early pays (return 111-144
+  # at 1M steps, 2 seeds); with std e^-1 the cost starts at ~0.5 and the ant walks (docs/RESULTS.md).
+  locomotion/ant:
+    <<: *locomotion
+    ppo: {init_log_std: -1.0, epochs: 10, minibatches: 8, reward_scale: 0.1}

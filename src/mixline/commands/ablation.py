@@ -25,6 +25,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--preset", default="cpu")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="extra training overrides for every run")
+    p.add_argument("--task-set", dest="task_sets", action="append", default=[], metavar="TASK:KEY=VALUE",
+                   help="a training override for the runs of one task (e.g. its budget)")
+    p.add_argument("--dataset", dest="datasets", action="append", default=[], metavar="TASK=PATH",
+                   help="D of TASK's ppo_cql runs: a `mixline collect` folder (ppo.cql_dataset); "
+                        "default: the agent's own earlier rollouts")
     p.add_argument("--out", default="runs/ablation")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
@@ -42,6 +47,7 @@ def run(args) -> int:
     if bad or not tasks or not algos or args.seeds < 1:
         raise ConfigError(f"ablation: unknown task(s)/algo(s) {bad} or --seeds < 1 (tasks: {sorted(REGISTRY)}, "
                           "algos: ppo, ppo_cql)")
+    overrides = run_overrides(args.sets, args.task_sets, args.datasets, tasks, algos)
     out = Path(args.out)
     runs: dict = {t: {a: [] for a in algos} for t in tasks}
     wall: dict = {}
@@ -53,7 +59,7 @@ def run(args) -> int:
                 if not done.is_file():
                     if not args.quiet:
                         print(f"[ablation] {t} {a} seed {s}", file=sys.stderr, flush=True)
-                    sets = [x for kv in args.sets for x in ("--set", kv)]
+                    sets = [x for kv in overrides[t, a] for x in ("--set", kv)]
                     argv = (["train", "--run-dir", str(d), "--resume", "--quiet"]
                             if (d / "checkpoints" / "latest.pt").exists() else
                             ["train", "--task", t, "--preset", args.preset, "--algo", a, "--run-dir", str(d),
@@ -66,3 +72,31 @@ def run(args) -> int:
     atomic_write_text(out / "ablation.md", md + "\n")
     print(md if not args.quiet else json.dumps({"plot": str(png), "table": str(out / "ablation.md")}))
     return 0
+
+
+
+
+def run_overrides(sets: list[str], task_sets: list[str], datasets: list[str], tasks: list[str],
+                  algos: list[str]) -> dict[tuple[str, str], list[str]]:
+    """{(task, algo): [KEY=VALUE, ...]}: `sets` for every run, "TASK:KEY=VALUE" for TASK's runs,
+    "TASK=PATH" as ppo.cql_dataset of TASK's ppo_cql runs."""
+    out = {(t, a): list(sets) for t in tasks for a in algos}
+    for t, kv in _per_task(task_sets, ":", tasks, "--task-set TASK:KEY=VALUE"):
+        for a in algos:
+            out[t, a].append(kv)
+    for t, path in _per_task(datasets, "=", tasks, "--dataset TASK=PATH"):
+        if "ppo_cql" in algos:
+            out[t, "ppo_cql"].append(f"ppo.cql_dataset={path}")
+    return out
+
+
+def _per_task(items: list[str], sep: str, tasks: list[str], form: str) -> list[tuple[str, str]]:
+    """[(task, value)] from "TASK<sep>VALUE" items, TASK one of `tasks` (aliases allowed)."""
+    out = []
+    for item in items:
+        task, found, value = item.partition(sep)
+        task = ALIASES.get(task.strip(), task.strip())
+        if not found or not value or task not in tasks:
+            raise ConfigError(f"ablation: {item!r} must be {form} with TASK one of {tasks}")
+        out.append((task, value))
+    return out

@@ -37,19 +37,25 @@ def final_value(run_dir, key: str) -> float:
     return float(y[-k:].mean())
 
 
-def metric_of(task: str) -> tuple[str, str]:
-    """(history key, label): return for locomotion, rolling task success for the coffee stages."""
-    return ("rollout/success_rolling", "success") if task.startswith("coffee/") else ("rollout/return", "return")
+def metrics_of(task: str) -> list[tuple[str, str]]:
+    """[(history key, label)]: return for locomotion; for the coffee stages rolling task success,
+    each arm's sub-goal rate (stage 1: its object lifted; what a short budget reaches first) and
+    the shaped return."""
+    if not task.startswith("coffee/"):
+        return [("rollout/return", "return")]
+    arms = [(f"rollout/subgoal_{a}", f"{a} sub-goal") for a in ("spoon_arm", "cup_arm")] if task == "coffee/grasp_lift" else []
+    return [("rollout/success_rolling", "success"), *arms, ("rollout/return", "return")]
 
 
 def plot(runs: dict, out) -> Path:
-    """`runs`: {task: {algo: [run_dir per seed]}} -> one panel per task, mean and 95% band per algo."""
+    """`runs`: {task: {algo: [run_dir per seed]}} -> one panel per task and metric, mean and 95%
+    band per algo."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 3.8), squeeze=False)
-    for ax, (task, algos) in zip(axes[0], runs.items()):
-        key, label = metric_of(task)
+    panels = [(task, algos, key, label) for task, algos in runs.items() for key, label in metrics_of(task)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.8), squeeze=False)
+    for ax, (task, algos, key, label) in zip(axes[0], panels):
         for k, (algo, dirs) in enumerate(algos.items()):
             curves = [series(d, key) for d in dirs]
             curves = [c for c in curves if len(c[0])]
@@ -72,8 +78,7 @@ def table(runs: dict, wall: dict) -> str:
     lines = ["| task | algo | seeds | final (mean, 95% CI) | per seed | env steps | wall-clock per run (min) |",
              "|---|---|---|---|---|---|---|"]
     for task, algos in runs.items():
-        key, label = metric_of(task)
-        for algo, dirs in algos.items():
+        for (key, label), (algo, dirs) in ((metric, a) for metric in metrics_of(task) for a in algos.items()):
             finals = [final_value(d, key) for d in dirs]
             m, lo, hi = mean_ci(finals)
             steps = [series(d, key)[0][-1] if len(series(d, key)[0]) else 0 for d in dirs]
