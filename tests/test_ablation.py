@@ -54,3 +54,19 @@ def test_overrides_for_a_task_not_ablated_or_malformed_are_refused(task_sets, da
     from mixline.config import ConfigError
     with pytest.raises(ConfigError, match="must be --(task-set|dataset)"):
         run_overrides([], task_sets, datasets, ["locomotion/ant", "coffee/grasp_lift"], ["ppo", "ppo_cql"])
+
+
+def test_table_gives_the_final_tenth_mean_std_and_interval_over_seeds(tmp_path):
+    import json
+
+    from mixline.report.ablation import table
+    dirs = []
+    for s, final in enumerate((10.0, 20.0)):
+        d = tmp_path / f"s{s}"
+        d.mkdir()
+        rows = [{"env_steps": 100 * (i + 1), "rollout/return": 0.0 if i < 18 else final} for i in range(20)]
+        (d / "history.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+        dirs.append(d)
+    md = table({"locomotion/ant": {"ppo": dirs}}, {str(d): 120.0 for d in dirs})
+    half = 12.706 * 50**0.5 / 2**0.5  # t(1) · std / sqrt(2), std = sqrt(50)
+    assert f"| locomotion/ant | ppo | 2 | return 15 ± 7.07 ({15 - half:.3g} to {15 + half:.3g}) | 10, 20 | 2000 | 2.0 |" in md

@@ -75,7 +75,7 @@ def plot(runs: dict, out) -> Path:
 
 
 def table(runs: dict, wall: dict) -> str:
-    lines = ["| task | algo | seeds | final (mean, 95% CI) | per seed | env steps | wall-clock per run (min) |",
+    lines = ["| task | algo | seeds | final (mean ± std over seeds, 95% CI) | per seed | env steps | wall-clock per run (min) |",
              "|---|---|---|---|---|---|---|"]
     for task, algos in runs.items():
         for (key, label), (algo, dirs) in ((metric, a) for metric in metrics_of(task) for a in algos.items()):
@@ -83,7 +83,8 @@ def table(runs: dict, wall: dict) -> str:
             m, lo, hi = mean_ci(finals)
             steps = [series(d, key)[0][-1] if len(series(d, key)[0]) else 0 for d in dirs]
             minutes = [wall.get(str(d), float("nan")) / 60 for d in dirs]
-            lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {m:.3g} ({lo:.3g} to {hi:.3g}) | "
+            sd = float(np.std(finals, ddof=1)) if len(finals) > 1 else 0.0
+            lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {m:.3g} ± {sd:.3g} ({lo:.3g} to {hi:.3g}) | "
                          f"{', '.join(f'{x:.3g}' for x in finals)} | {int(np.mean(steps))} | "
                          f"{np.mean(minutes):.1f} |")
     return "\n".join(lines)
