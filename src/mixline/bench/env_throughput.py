@@ -49,6 +49,7 @@ class BenchConfig:
     warmup_steps: int = 5  # batch steps before each timed measurement
     slice_seconds: float = 0.25  # measurements are taken round-robin in slices of this length
     seed: int = 0
+    env: tuple = ()  # (key, value) env overrides of the measured env
 
     def validate(self) -> None:
         from mixline.envs.registry import REGISTRY, make_env
@@ -66,6 +67,7 @@ class BenchConfig:
                               "the backend never uses more threads than worlds")
         if self.task not in REGISTRY:
             make_env(self.task, 1)  # raises ConfigError with the closest known name
+        make_env(self.task, 1, **dict(self.env)).close()  # an unknown or bad env key fails here, named
 
 
 def _require_int(value, flag: str, low: int) -> None:
@@ -216,7 +218,7 @@ def run_benchmark(cfg: BenchConfig, log=None) -> dict:
     envs, raws = {}, {}
     try:
         for t in counts:
-            env = make_env(cfg.task, n, seed=cfg.seed, num_threads=t)
+            env = make_env(cfg.task, n, seed=cfg.seed, num_threads=t, **dict(cfg.env))
             env.reset()
             envs[t] = env
         first = envs[counts[0]]
@@ -302,6 +304,7 @@ def run_benchmark(cfg: BenchConfig, log=None) -> dict:
     result = {
         "task": cfg.task,
         "num_envs": n,
+        "env_overrides": dict(cfg.env),
         "threads": cfg.threads,
         "thread_counts": counts,
         "substeps": substeps,

@@ -30,6 +30,8 @@ def add_parser(subparsers) -> None:
                    help="seconds per round-robin slice; the configurations are interleaved at this grain")
     e.add_argument("--warmup", type=int, default=5, help="untimed batch steps before each measurement")
     e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--set", dest="sets", action="append", default=[], metavar="env.KEY=VALUE",
+                   help="env config of the measured env (e.g. env.compiled=true); the raw stepper is unchanged")
     e.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
     e.add_argument("--out", default=None, help="also write the JSON result to this file")
     e.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -112,10 +114,14 @@ def run(args) -> int:
     if args.bench_target != "env":  # argparse restricts the choices; kept for direct callers
         raise ConfigError(f"unknown bench target '{args.bench_target}'")
     from mixline.bench.env_throughput import BenchConfig, format_table, run_benchmark
+    from mixline.train.config import parse_sets
 
+    sets = parse_sets(args.sets)
+    if set(sets) - {"env"}:
+        raise ConfigError("bench env --set takes env.KEY=VALUE only")
     cfg = BenchConfig(task=args.task, num_envs=args.num_envs, threads=args.threads, seconds=args.seconds,
                       repeats=args.repeats, warmup_steps=args.warmup, slice_seconds=args.slice,
-                      seed=args.seed)
+                      seed=args.seed, env=tuple(sorted(sets.get("env", {}).items())))
     cfg.validate()
     result = run_benchmark(cfg, log=None if args.quiet else log)
     if args.json:

@@ -73,6 +73,13 @@ class CoffeeTask(Task):
         self._grip_ready = torch.zeros((n, 2), dtype=torch.bool, device=dev)
         self._grip_stale = torch.ones(n, dtype=torch.bool, device=dev)
         self._evaluated = (-1, None)  # (backend generation, CoffeeState) of the last evaluate
+        self._observation = coffee_observation
+        if cfg.compiled:
+            # Single-threaded kernels: the physics threads are idle meanwhile, and OpenMP threads that
+            # spin after a kernel would take their cores. Shapes are fixed (num_envs): no dynamic shapes.
+            opts = {"options": {"cpp.threads": 1}} if self.device.type == "cpu" else {}
+            self._evaluate = torch.compile(self._evaluate, dynamic=False, **opts)
+            self._observation = torch.compile(coffee_observation, dynamic=False, **opts)
 
     def passive_actions(self) -> torch.Tensor | None:
         if self.cfg.gripper != "auto":
@@ -157,7 +164,7 @@ class CoffeeTask(Task):
         gen, st = self._evaluated
         if gen != self.backend.generation:
             st = self.state()
-        obs = coffee_observation(st.q, st.qd, self.q_low, self.q_high, st.grasp_pos - st.grip_pos,
+        obs = self._observation(st.q, st.qd, self.q_low, self.q_high, st.grasp_pos - st.grip_pos,
                                  st.obj_pose, self.cfg.obs_clip)
         if not self.cfg.observe_stage:
             return obs
@@ -193,9 +200,15 @@ class CoffeeTask(Task):
         return elbow.any(1) | (st.grip_pos[..., 2] < 0.0).any(1)
 
     def evaluate(self) -> StepResult:
-        n, c, prog = self.backend.num_envs, self.cfg, self.progress
         st = self.state()
         self._evaluated = (self.backend.generation, st)
+        return self._evaluate(st)
+
+    def _evaluate(self, st: CoffeeState) -> StepResult:
+        """`evaluate` on a state read from the backend. Kept free of the backend's generation
+        counter: with `compiled`, every value it reads that changes per step must be a tensor (a
+        changing Python number would recompile it each step)."""
+        n, c, prog = self.backend.num_envs, self.cfg, self.progress
         fails = self.failures(st)
         self.time_seen.copy_(self.backend.time)
         failure = torch.stack(list(fails.values()), 1).any(1)
