@@ -1,6 +1,6 @@
 """Where one coffee env step's time goes, at 64 envs (the issue-2 bench configuration).
 
-    python benchmarks/env_step_parts.py [--threads 2] [--task coffee/grasp_lift]
+    python benchmarks/env_step_parts.py [--threads 2] [--task coffee/grasp_lift] [--compiled]
 
 Times, per batch step (best of 5 rounds of 60 steps): the action check and mapping, `backend.step`
 (physics with the post-step kinematics and buffer copies), `task.evaluate`, `task.observe`, and a
@@ -24,9 +24,10 @@ def main() -> None:
     ap.add_argument("--task", default="coffee/grasp_lift")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--compiled", action="store_true", help="env.compiled=true (compiled during the warm-up)")
     args = ap.parse_args()
     n = args.num_envs
-    env = mixline.make_env(args.task, num_envs=n, seed=0, num_threads=args.threads)
+    env = mixline.make_env(args.task, num_envs=n, seed=0, num_threads=args.threads, compiled=args.compiled)
     env.reset()
     g = torch.Generator().manual_seed(0)
     acts = [torch.rand(n, env.action_dim, generator=g) * 2 - 1 for _ in range(50)]
@@ -60,7 +61,8 @@ def main() -> None:
         t["raw stepper"] = clock() - t0
         for key, v in t.items():
             best[key] = min(best.get(key, float("inf")), 1e3 * v / steps)
-    print(f"{args.task}, {n} envs, {args.threads} threads: ms per batch step (best of 5)")
+    print(f"{args.task}, {n} envs, {args.threads} threads{', compiled' if args.compiled else ''}: "
+          "ms per batch step (best of 5)")
     for key, v in best.items():
         print(f"  {key:16s} {v:7.3f}")
     raw.close()

@@ -194,8 +194,8 @@ def test_compiled_step_matches_the_eager_step():
             torch.testing.assert_close(r2, r1, rtol=0, atol=1e-5)
             torch.testing.assert_close(i2["group_reward"], i1["group_reward"], rtol=0, atol=1e-5)
             assert torch.equal(te1, te2) and torch.equal(tr1, tr2) and torch.equal(i1["subgoal"], i2["subgoal"])
-        # scoring and observation were compiled, once: no recompilation per step
-        assert graphs + 2 <= counters["stats"]["unique_graphs"] <= graphs + 3
+        # scoring and observation in one graph, compiled once: no graph break, no recompilation per step
+        assert counters["stats"]["unique_graphs"] == graphs + 1
     finally:
         eager.close()
         comp.close()

@@ -5,12 +5,25 @@ dimension N. Arm index 0 = spoon arm, 1 = cup arm; object index 0 = spoon, 1 = c
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from mixline.sim import scene
 
 ARM_PREFIX = scene.ARMS
 OBJECTS = ("spoon", "cup")
+
+
+class StateBuffers(NamedTuple):
+    """The backend buffers a `CoffeeState` reads (by default the backend itself, which has them as
+    attributes): passed explicitly into the compiled step, so that they are its inputs."""
+    qpos: torch.Tensor
+    qvel: torch.Tensor
+    site_xpos: torch.Tensor
+    site_xmat: torch.Tensor
+    sensordata: torch.Tensor
+    time: torch.Tensor
 
 
 class cached_property:  # noqa: N801 (named after functools')
@@ -46,9 +59,9 @@ class CoffeeState:
     arm_table_force, arm_other_object_force (N, 2); arm_arm_force, spoon_cup_force (N,).
     """
 
-    def __init__(self, reader: StateReader, actions: torch.Tensor):
+    def __init__(self, reader: StateReader, actions: torch.Tensor, buffers: StateBuffers | None = None):
         self._r = reader
-        self._b = reader.backend
+        self._b = self.buffers = buffers or reader.backend  # the backend's (N, ...) state buffers
         self.actions = actions
         self.q_low, self.q_high = reader.q_low, reader.q_high
 
@@ -106,7 +119,7 @@ class CoffeeState:
 
     def replace(self, **fields) -> CoffeeState:
         """A copy with some fields overridden (constructed test states); derived fields recompute."""
-        new = CoffeeState(self._r, self.actions)
+        new = CoffeeState(self._r, self.actions, self.buffers)
         new._overrides = {**getattr(self, "_overrides", {}), **fields}
         new.__dict__.update(new._overrides)
         return new
@@ -142,5 +155,5 @@ class StateReader:
                    + [force(f"{ARM_PREFIX[0]}cup"), force(f"{ARM_PREFIX[1]}spoon"), force("arm_arm"), force("spoon_cup")])
         self.sensor_idx = starts.unsqueeze(-1) + torch.arange(4, device=dev)
 
-    def read(self, actions: torch.Tensor) -> CoffeeState:
-        return CoffeeState(self, actions)
+    def read(self, actions: torch.Tensor, buffers: StateBuffers | None = None) -> CoffeeState:
+        return CoffeeState(self, actions, buffers)

@@ -17,7 +17,7 @@ from mixline.tasks.base import StepResult, Task
 from mixline.tasks.coffee import rewards, success
 from mixline.tasks.coffee.config import CoffeeConfig
 from mixline.tasks.coffee.observation import OBS_DIM, coffee_observation
-from mixline.tasks.coffee.state import CoffeeState, StateReader
+from mixline.tasks.coffee.state import CoffeeState, StateBuffers, StateReader
 
 ACTION_DIM = 18
 STAGES = {"grasp_lift": 0, "insert": 1, "stir": 2, "full": 0}
@@ -72,14 +72,14 @@ class CoffeeTask(Task):
         # (the state the next action starts from), recomputed only for worlds replaced since
         self._grip_ready = torch.zeros((n, 2), dtype=torch.bool, device=dev)
         self._grip_stale = torch.ones(n, dtype=torch.bool, device=dev)
-        self._evaluated = (-1, None)  # (backend generation, CoffeeState) of the last evaluate
-        self._observation = coffee_observation
+        self._evaluated = (-1, None)  # (backend generation, observation) of the last evaluate
+        self._score_compiled = None
         if cfg.compiled:
-            # Single-threaded kernels: the physics threads are idle meanwhile, and OpenMP threads that
-            # spin after a kernel would take their cores. Shapes are fixed (num_envs): no dynamic shapes.
+            # One graph from the raw buffers to the results and the observation. Single-threaded
+            # kernels: the physics threads idle meanwhile, and OpenMP threads spinning after a kernel
+            # would take their cores. Shapes are fixed (num_envs): no dynamic shapes.
             opts = {"options": {"cpp.threads": 1}} if self.device.type == "cpu" else {}
-            self._evaluate = torch.compile(self._evaluate, dynamic=False, **opts)
-            self._observation = torch.compile(coffee_observation, dynamic=False, **opts)
+            self._score_compiled = torch.compile(self._score, dynamic=False, **opts)
 
     def passive_actions(self) -> torch.Tensor | None:
         if self.cfg.gripper != "auto":
@@ -159,12 +159,12 @@ class CoffeeTask(Task):
 
     # -- observation ------------------------------------------------------------------------
     def observe(self) -> torch.Tensor:
-        # The state `evaluate` read this step if the worlds have not changed since (its gathers serve
-        # both), else a fresh read.
-        gen, st = self._evaluated
-        if gen != self.backend.generation:
-            st = self.state()
-        obs = self._observation(st.q, st.qd, self.q_low, self.q_high, st.grasp_pos - st.grip_pos,
+        # What `evaluate` observed this step if the worlds have not changed since, else a fresh read.
+        gen, obs = self._evaluated
+        return obs if gen == self.backend.generation else self._observe(self.state())
+
+    def _observe(self, st: CoffeeState) -> torch.Tensor:
+        obs = coffee_observation(st.q, st.qd, self.q_low, self.q_high, st.grasp_pos - st.grip_pos,
                                  st.obj_pose, self.cfg.obs_clip)
         if not self.cfg.observe_stage:
             return obs
@@ -176,7 +176,7 @@ class CoffeeTask(Task):
         return self.reader.read(self.last_actions)
 
     def failures(self, st: CoffeeState) -> dict[str, torch.Tensor]:
-        b, c = self.backend, self.cfg
+        b, c = st.buffers, self.cfg
         h = st.obj_height
         dropped = (h < -c.fall_margin).any(1)
         if c.stage != "grasp_lift":
@@ -200,17 +200,24 @@ class CoffeeTask(Task):
         return elbow.any(1) | (st.grip_pos[..., 2] < 0.0).any(1)
 
     def evaluate(self) -> StepResult:
-        st = self.state()
-        self._evaluated = (self.backend.generation, st)
-        return self._evaluate(st)
+        b = self.backend
+        score = self._score_compiled or self._score
+        res, obs = score(b.qpos, b.qvel, b.site_xpos, b.site_xmat, b.sensordata, b.time, self.last_actions)
+        self._evaluated = (b.generation, obs)  # observe() after this step returns it
+        return res
+
+    def _score(self, qpos, qvel, site_xpos, site_xmat, sensordata, time, actions) -> tuple[StepResult, torch.Tensor]:
+        """The step's results and observation from the backend's buffers. With `compiled` this is
+        the compiled graph: every input that changes per step is a tensor (a changing Python number,
+        such as the backend's generation counter, would recompile it every step)."""
+        st = self.reader.read(actions, StateBuffers(qpos, qvel, site_xpos, site_xmat, sensordata, time))
+        res = self._evaluate(st)
+        return res, self._observe(st)
 
     def _evaluate(self, st: CoffeeState) -> StepResult:
-        """`evaluate` on a state read from the backend. Kept free of the backend's generation
-        counter: with `compiled`, every value it reads that changes per step must be a tensor (a
-        changing Python number would recompile it each step)."""
         n, c, prog = self.backend.num_envs, self.cfg, self.progress
         fails = self.failures(st)
-        self.time_seen.copy_(self.backend.time)
+        self.time_seen.copy_(st.buffers.time)
         failure = torch.stack(list(fails.values()), 1).any(1)
         # The stage each env works on: fixed for a stage task, the next one to do for the full task.
         full = c.stage == "full"
