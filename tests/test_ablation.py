@@ -70,3 +70,23 @@ def test_table_gives_the_final_tenth_mean_std_and_interval_over_seeds(tmp_path):
     md = table({"locomotion/ant": {"ppo": dirs}}, {str(d): 120.0 for d in dirs})
     half = 12.706 * 50**0.5 / 2**0.5  # t(1) · std / sqrt(2), std = sqrt(50)
     assert f"| locomotion/ant | ppo | 2 | return 15 ± 7.07 ({15 - half:.3g} to {15 + half:.3g}) | 10, 20 | 2000 | 2.0 |" in md
+
+
+def test_an_interrupted_run_is_not_recorded_as_finished(tmp_path, monkeypatch):
+    import mixline.pipeline
+    monkeypatch.setattr(mixline.pipeline, "_cli", lambda argv: {"stop": "interrupted", "wall_clock_s": 1.0})
+    args = ["ablation", "--tasks", "ant", "--algos", "ppo", "--seeds", "1", "--out", str(tmp_path), "--quiet"]
+    assert main(args) == 130
+    assert not (tmp_path / "locomotion_ant" / "ppo" / "s0" / "done.json").exists()
+
+
+def test_report_only_trains_nothing_and_reports_the_finished_runs(tmp_path, capsys):
+    base = ["ablation", "--tasks", "ant", "--algos", "ppo", "--preset", "smoke", "--out", str(tmp_path),
+            "--set", "run.num_envs=2", "--set", "run.max_iterations=2", "--set", "ppo.horizon=4"]
+    assert main(base + ["--seeds", "1", "--report-only"]) == 2
+    assert "no finished run" in capsys.readouterr().err
+    assert main(base + ["--seeds", "1"]) == 0
+    capsys.readouterr()
+    assert main(base + ["--seeds", "3", "--report-only"]) == 0  # seeds 1 and 2 were never run
+    assert "| locomotion/ant | ppo | 1 | return " in capsys.readouterr().out
+    assert not (tmp_path / "locomotion_ant" / "ppo" / "s1").exists()

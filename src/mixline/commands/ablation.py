@@ -30,6 +30,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--dataset", dest="datasets", action="append", default=[], metavar="TASK=PATH",
                    help="D of TASK's ppo_cql runs: a `mixline collect` folder (ppo.cql_dataset); "
                         "default: the agent's own earlier rollouts")
+    p.add_argument("--report-only", action="store_true",
+                   help="train nothing: curves and table of the finished runs (cells without one are left out)")
     p.add_argument("--out", default="runs/ablation")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
@@ -56,6 +58,8 @@ def run(args) -> int:
             for s in range(args.seeds):
                 d = out / t.replace("/", "_") / a / f"s{s}"
                 done = d / "done.json"
+                if args.report_only and not done.is_file():
+                    continue
                 if not done.is_file():
                     if not args.quiet:
                         print(f"[ablation] {t} {a} seed {s}", file=sys.stderr, flush=True)
@@ -64,16 +68,23 @@ def run(args) -> int:
                             if (d / "checkpoints" / "latest.pt").exists() else
                             ["train", "--task", t, "--preset", args.preset, "--algo", a, "--run-dir", str(d),
                              "--quiet", "--set", f"run.seed={s}", *sets])
-                    atomic_write_text(done, json.dumps(_cli(argv)))
+                    result = _cli(argv)
+                    if result.get("stop") == "interrupted":  # signalled: saved, resumable, not finished
+                        print(f"[ablation] interrupted in {d}; run the same command again to resume",
+                              file=sys.stderr, flush=True)
+                        return 130
+                    atomic_write_text(done, json.dumps(result))
                 wall[str(d)] = json.loads(done.read_text())["wall_clock_s"]
                 runs[t][a].append(d)
+    runs = {t: {a: dirs for a, dirs in algos.items() if dirs} for t, algos in runs.items()}
+    runs = {t: algos for t, algos in runs.items() if algos}
+    if not runs:
+        raise ConfigError(f"ablation --report-only: no finished run under {out}")
     png = plot(runs, out / "ablation.png")
     md = table(runs, wall)
     atomic_write_text(out / "ablation.md", md + "\n")
     print(md if not args.quiet else json.dumps({"plot": str(png), "table": str(out / "ablation.md")}))
     return 0
-
-
 
 
 def run_overrides(sets: list[str], task_sets: list[str], datasets: list[str], tasks: list[str],
