@@ -74,6 +74,11 @@ def plot(runs: dict, out) -> Path:
     return save_figure(fig, out)
 
 
+def _fmt(x: float) -> str:
+    """Returns as whole numbers, rates and small values with 3 significant digits."""
+    return f"{x:.0f}" if abs(x) >= 100 else f"{x:.3g}"
+
+
 def table(runs: dict, wall: dict) -> str:
     lines = ["| task | algo | seeds | final (mean ± std over seeds, 95% CI) | per seed | env steps | wall-clock per run (min) |",
              "|---|---|---|---|---|---|---|"]
@@ -84,7 +89,7 @@ def table(runs: dict, wall: dict) -> str:
             steps = [series(d, key)[0][-1] if len(series(d, key)[0]) else 0 for d in dirs]
             minutes = [wall.get(str(d), float("nan")) / 60 for d in dirs]
             sd = float(np.std(finals, ddof=1)) if len(finals) > 1 else 0.0
-            lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {m:.3g} ± {sd:.3g} ({lo:.3g} to {hi:.3g}) | "
-                         f"{', '.join(f'{x:.3g}' for x in finals)} | {int(np.mean(steps))} | "
+            lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {_fmt(m)} ± {_fmt(sd)} ({_fmt(lo)} to {_fmt(hi)}) | "
+                         f"{', '.join(_fmt(x) for x in finals)} | {int(np.mean(steps))} | "
                          f"{np.mean(minutes):.1f} |")
     return "\n".join(lines)
