@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mixline.report.curves import read_history, save_figure
+from mixline.report.curves import read_history, save_figure, smooth
 
 # two-sided 95% Student-t quantiles by degrees of freedom (few seeds: the normal 1.96 is too narrow)
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
@@ -57,7 +57,9 @@ def plot(runs: dict, out) -> Path:
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.8), squeeze=False)
     for ax, (task, algos, key, label) in zip(axes[0], panels):
         for k, (algo, dirs) in enumerate(algos.items()):
-            curves = [series(d, key) for d in dirs]
+            # each seed's curve smoothed over 20 iterations (rolling success is smooth already)
+            curves = [(x, y if key.endswith("rolling") else np.array(smooth(list(y))))
+                      for x, y in (series(d, key) for d in dirs)]
             curves = [c for c in curves if len(c[0])]
             if not curves:
                 continue
@@ -68,7 +70,7 @@ def plot(runs: dict, out) -> Path:
             if len(curves) > 1:
                 half = T95.get(len(curves) - 1, 1.96) * ys.std(0, ddof=1) / math.sqrt(len(curves))
                 ax.fill_between(grid, m - half, m + half, color=f"C{k}", alpha=0.2)
-        ax.set(title=task, xlabel="env steps", ylabel=label)
+        ax.set(title=task, xlabel="env steps", ylabel=label + ("" if key.endswith("rolling") else " (20-it. mean)"))
         ax.legend(fontsize=8)
     fig.tight_layout()
     return save_figure(fig, out)

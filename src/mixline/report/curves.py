@@ -15,7 +15,8 @@ def read_history(run_dir) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def _smooth(xs: list[float], k: int = 20) -> list[float]:
+def smooth(xs: list[float], k: int = 20) -> list[float]:
+    """Trailing moving average over the last `k` values (per-iteration rollout means are noisy)."""
     out, acc = [], []
     for x in xs:
         acc.append(x)
@@ -50,13 +51,13 @@ def plot_runs(runs: dict[str, str | Path], out, title: str = "", x: str = "minut
             if not pts:
                 continue
             xs, vals = zip(*pts)
-            vals = vals if key.endswith("rolling") else _smooth(list(vals))
+            vals = vals if key.endswith("rolling") else smooth(list(vals))
             ax_s.plot(xs, vals, color=colour, ls=("-", "--", ":")[j], lw=1.5 if j == 0 else 1.0,
                       label=f"{label}: {name}")
         rets = [(x, r["rollout/return"]) for x, r in zip(t, h) if "rollout/return" in r]
         if rets:
             xs, vals = zip(*rets)
-            ax_r.plot(xs, _smooth(list(vals)), color=colour, label=label)
+            ax_r.plot(xs, smooth(list(vals)), color=colour, label=label)
         for a, b, x in zip(h, h[1:], t[1:]):
             if a["wait/phase"] != b["wait/phase"]:
                 for ax in (ax_s, ax_r):
