@@ -52,7 +52,7 @@ class BenchConfig:
     env: tuple = ()  # (key, value) env overrides of the measured env
 
     def validate(self) -> None:
-        from mixline.envs.registry import REGISTRY, make_env
+        from mixline.envs.registry import make_env
 
         _require_int(self.num_envs, "num-envs", 1)
         _require_int(self.threads, "threads", 1)
@@ -65,9 +65,8 @@ class BenchConfig:
         if self.threads > self.num_envs:
             raise ConfigError(f"--threads ({self.threads}) must not exceed --num-envs ({self.num_envs}): "
                               "the backend never uses more threads than worlds")
-        if self.task not in REGISTRY:
-            make_env(self.task, 1)  # raises ConfigError with the closest known name
-        make_env(self.task, 1, **dict(self.env)).close()  # an unknown or bad env key fails here, named
+        # an unknown task (with the closest known name) or a bad env key fails here, named
+        make_env(self.task, 1, **dict(self.env)).close()
 
 
 def _require_int(value, flag: str, low: int) -> None:

@@ -76,6 +76,7 @@ def run(args) -> int:
                     atomic_write_text(done, json.dumps(result))
                 wall[str(d)] = json.loads(done.read_text())["wall_clock_s"]
                 runs[t][a].append(d)
+    # --report-only: cells without a finished run are left out
     runs = {t: {a: dirs for a, dirs in algos.items() if dirs} for t, algos in runs.items()}
     runs = {t: algos for t, algos in runs.items() if algos}
     if not runs:

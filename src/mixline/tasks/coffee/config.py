@@ -37,9 +37,9 @@ class CoffeeConfig:
     # observation, 77 entries. The stage follows from the success history, which a policy of the 74
     # entries cannot see: near a stage's success threshold its states look like the next stage's start.
     observe_stage: bool = False
-    # torch.compile the per-step scoring (evaluate) and the observation: one fused, single-threaded
-    # kernel instead of ~250 small torch ops (docs/RESULTS.md, env throughput). Costs 20-60 s of
-    # compilation at the first step; results equal the eager ones up to float rounding, not bit for bit.
+    # torch.compile the per-step scoring (evaluate) and the observation: one graph of single-threaded
+    # kernels instead of ~250 small torch ops (docs/physics.md). Costs 8-50 s of compilation at the
+    # first step; results equal the eager ones (bit-identical in tests/test_env_api.py).
     compiled: bool = False
     state_bank: str = ""  # .npz of saved full physics states to reset from (instead of the home pose)
     # Stage-1 success: both objects held by both fingers of their gripper and lifted this high

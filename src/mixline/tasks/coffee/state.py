@@ -61,17 +61,17 @@ class CoffeeState:
 
     def __init__(self, reader: StateReader, actions: torch.Tensor, buffers: StateBuffers | None = None):
         self._r = reader
-        self._b = self.buffers = buffers or reader.backend  # the backend's (N, ...) state buffers
+        self.buffers = buffers or reader.backend  # the backend's (N, ...) state buffers
         self.actions = actions
         self.q_low, self.q_high = reader.q_low, reader.q_high
 
     # One gather per backend buffer (positions, velocities, sites, frames, contact sensors); the
     # fields are views into it.
-    _qpos = cached_property(lambda s: s._b.qpos[:, s._r.qpos_idx])  # (N, 18 + 14): arms, objects
-    _qvel = cached_property(lambda s: s._b.qvel[:, s._r.qvel_idx])  # (N, 18 + 6): arms, objects
-    _site_pos = cached_property(lambda s: s._b.site_xpos[:, s._r.site_ids])  # (N, 10, 3)
-    _frame = cached_property(lambda s: s._b.site_xmat[:, s._r.frame_ids].view(-1, 4, 3, 3))
-    _sensor = cached_property(lambda s: s._b.sensordata[:, s._r.sensor_idx])  # (N, 10, 4): found, force
+    _qpos = cached_property(lambda s: s.buffers.qpos[:, s._r.qpos_idx])  # (N, 18 + 14): arms, objects
+    _qvel = cached_property(lambda s: s.buffers.qvel[:, s._r.qvel_idx])  # (N, 18 + 6): arms, objects
+    _site_pos = cached_property(lambda s: s.buffers.site_xpos[:, s._r.site_ids])  # (N, 10, 3)
+    _frame = cached_property(lambda s: s.buffers.site_xmat[:, s._r.frame_ids].view(-1, 4, 3, 3))
+    _sensor = cached_property(lambda s: s.buffers.sensordata[:, s._r.sensor_idx])  # (N, 10, 4): found, force
     _force = cached_property(lambda s: torch.linalg.vector_norm(s._sensor[..., 1:], dim=-1))
 
     q = cached_property(lambda s: s._qpos[:, :18])
