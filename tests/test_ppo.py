@@ -392,3 +392,13 @@ def test_cql_ppo_dual_lowers_alpha_prime_below_the_target_and_uses_own_rollouts(
     runner.train()
     assert len(runner.ppo.memory) == 2 and runner.ppo.memory[0].shape == (32, 4)  # D = the last 2 rollouts
     assert "cql/gap" in runner.history[-1] and "cql/gap" not in runner.history[0]  # no D before the first rollout
+
+
+def test_cql_ppo_value_of_off_policy_states_stays_bounded_once_the_constraint_holds():
+    # D far from ρ and nothing fitting V on D: the linear Lagrangian raised V(D) without bound (the
+    # coffee ablation diverged to gaps of −5e4); penalising only the violation stops at the target.
+    cfg = PPOConfig(hidden=(32,), epochs=2, minibatches=2, lr=3e-3, lr_schedule="fixed", cql=True, cql_target=0.0,
+                    cql_alpha_lr=1e-4)  # α′ stays ≈ 1 throughout, as a slow dual does in practice
+    gap, stats, _ = _value_gap(cfg, updates=150)
+    assert -2.0 < -gap < 0.5, gap  # E_ρV − E_DV ends near τ = 0, not far below it
+    assert 0.9 < stats["cql/alpha_prime"] <= 1.02

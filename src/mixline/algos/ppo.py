@@ -6,10 +6,12 @@ the policy is trained on: arms locked or waiting (wait training) and dims the en
 auto gripper) are left out of log-probabilities, entropy, KL and the bounds loss.
 
 CQL+PPO (`cql: true`, `mixline train --algo ppo_cql`): the value loss adds
-α′·(E_{s∼ρ}[V(s)] − E_{s∼D}[V(s)] − cql_target) on normalized values, ρ = the minibatch's
+α′·max(E_{s∼ρ}[V(s)] − E_{s∼D}[V(s)] − cql_target, 0) on normalized values, ρ = the minibatch's
 on-policy states, D = states of an offline dataset (`cql_dataset`, a `mixline collect` folder) or,
 without one, of the agent's own last `cql_memory` rollouts; α′ ≥ 0 by dual ascent (it grows while
-the gap exceeds the target). With D drawn from the policy itself the term vanishes in expectation.
+the gap exceeds the target). Only a violation is penalised (max(·, 0)): V is fitted on ρ alone, so
+the linear Lagrangian would raise V(D) without bound. With D drawn from the policy itself the gap is
+zero in expectation: α′ does not grow and only the minibatch noise of the gap is penalised.
 
 Credit (`credit: per_arm`): the env reports each arm's share of the reward (info["group_reward"]),
 the critic has one value per arm, GAE runs per arm, and each arm's log-probability ratio is clipped
@@ -213,7 +215,9 @@ class PPO:
         if cfg.cql and mb.get("offline_obs") is not None:
             gap = value_n.mean() - model.heads(mb["offline_obs"])[1].mean()  # E_ρ V − E_D V (normalized)
             alpha_prime = self.log_alpha_prime.exp()
-            loss = loss + alpha_prime.detach() * (gap - cfg.cql_target)
+            # Only a violated constraint pushes V: nothing fits V on D's states, so the linear Lagrangian
+            # α′·(gap − τ) has no minimum in V(D) and, with off-policy D, drove it to +∞ (docs/RESULTS.md).
+            loss = loss + alpha_prime.detach() * (gap - cfg.cql_target).clamp_min(0.0)
             shared_gap = distributed.mean_scalar(gap.detach()).to(gap.dtype) if distributed.enabled() else gap.detach()
             self.alpha_opt.zero_grad(set_to_none=True)
             (-(alpha_prime * (shared_gap - cfg.cql_target))).backward()  # dual ascent on α′
