@@ -2,6 +2,7 @@
 exact checkpoint/resume, and a training run that must improve on a tiny problem."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -402,3 +403,7 @@ def test_cql_ppo_value_of_off_policy_states_stays_bounded_once_the_constraint_ho
     gap, stats, _ = _value_gap(cfg, updates=150)
     assert -2.0 < -gap < 0.5, gap  # E_ρV − E_DV ends near τ = 0, not far below it
     assert 0.9 < stats["cql/alpha_prime"] <= 1.02
+    linear, _, _ = _value_gap(dataclasses.replace(cfg, cql_penalty="linear"), updates=150)
+    assert linear > 20.0, linear  # the literal Lagrangian keeps raising V(D) (measured: 61)
+    with pytest.raises(ConfigError, match="ppo.cql_penalty"):
+        PPOConfig(cql_penalty="hinge").validate()

@@ -10,7 +10,8 @@ CQL+PPO (`cql: true`, `mixline train --algo ppo_cql`): the value loss adds
 on-policy states, D = states of an offline dataset (`cql_dataset`, a `mixline collect` folder) or,
 without one, of the agent's own last `cql_memory` rollouts; α′ ≥ 0 by dual ascent (it grows while
 the gap exceeds the target). Only a violation is penalised (max(·, 0)): V is fitted on ρ alone, so
-the linear Lagrangian would raise V(D) without bound. With D drawn from the policy itself the gap is
+the linear Lagrangian (`cql_penalty: linear`, DESIGN.md's literal form, kept for the record) raises
+V(D) without bound when D is off-policy. With D drawn from the policy itself the gap is
 zero in expectation: α′ does not grow and only the minibatch noise of the gap is penalised.
 
 Credit (`credit: per_arm`): the env reports each arm's share of the reward (info["group_reward"]),
@@ -67,6 +68,7 @@ class PPOConfig:
     cql: bool = False
     cql_dataset: str = ""
     cql_target: float = 0.0  # τ, in normalized value units
+    cql_penalty: Literal["violation", "linear"] = "violation"  # linear: DESIGN.md's literal α′·(gap − τ)
     cql_alpha_lr: float = 1e-3
     cql_batch: int = 256  # offline states per minibatch
     cql_memory: int = 10  # iterations of own rollouts kept as D when there is no dataset
@@ -86,6 +88,8 @@ class PPOConfig:
                 "config key 'ppo.actor_per_arm' needs 'ppo.shared: false' (separate actor and critic)")
         require(self.reward_scale > 0, f"config key 'ppo.reward_scale' must be > 0, got {self.reward_scale}")
         require(self.credit in ("team", "per_arm"), f"config key 'ppo.credit' must be team or per_arm, got {self.credit!r}")
+        require(self.cql_penalty in ("violation", "linear"),
+                f"config key 'ppo.cql_penalty' must be violation or linear, got {self.cql_penalty!r}")
         require(self.cql_alpha_lr > 0, f"config key 'ppo.cql_alpha_lr' must be > 0, got {self.cql_alpha_lr}")
         require(self.cql_batch >= 1 and self.cql_memory >= 1, "config keys 'ppo.cql_batch', 'ppo.cql_memory' must be >= 1")
 
@@ -215,9 +219,10 @@ class PPO:
         if cfg.cql and mb.get("offline_obs") is not None:
             gap = value_n.mean() - model.heads(mb["offline_obs"])[1].mean()  # E_ρ V − E_D V (normalized)
             alpha_prime = self.log_alpha_prime.exp()
-            # Only a violated constraint pushes V: nothing fits V on D's states, so the linear Lagrangian
-            # α′·(gap − τ) has no minimum in V(D) and, with off-policy D, drove it to +∞ (docs/RESULTS.md).
-            loss = loss + alpha_prime.detach() * (gap - cfg.cql_target).clamp_min(0.0)
+            # Only a violated constraint pushes V by default: nothing fits V on D's states, so the linear
+            # Lagrangian α′·(gap − τ) has no minimum in V(D); with expert D it ran off (docs/RESULTS.md).
+            excess = gap - cfg.cql_target
+            loss = loss + alpha_prime.detach() * (excess.clamp_min(0.0) if cfg.cql_penalty == "violation" else excess)
             shared_gap = distributed.mean_scalar(gap.detach()).to(gap.dtype) if distributed.enabled() else gap.detach()
             self.alpha_opt.zero_grad(set_to_none=True)
             (-(alpha_prime * (shared_gap - cfg.cql_target))).backward()  # dual ascent on α′
