@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import torch
@@ -35,6 +36,9 @@ def test_train_writes_checkpoint_logs_and_policy(smoke_run, capsys):
                 "rollout/success_rolling"):
         assert key in hist[-1], key
     assert hist[0]["wait/phase_name"] == "spoon" and hist[-1]["wait/phase_name"] == "both"  # budget of 2
+    (prov,) = json.loads((smoke_run / "provenance.json").read_text())
+    assert prov["mixline"] and prov["torch"] and prov["mujoco"] and prov["argv"][0]
+    assert prov["git_commit"] is None or re.fullmatch(r"[0-9a-f]{40}", prov["git_commit"])
 
 
 def test_resume_extends_a_finished_run(smoke_run, capsys):
@@ -44,6 +48,7 @@ def test_resume_extends_a_finished_run(smoke_run, capsys):
     assert summary["iterations"] == 4
     hist = (smoke_run / "history.jsonl").read_text().splitlines()
     assert [json.loads(h)["iteration"] for h in hist] == [1, 2, 3, 4]
+    assert len(json.loads((smoke_run / "provenance.json").read_text())) == 2  # the start and the resume
 
 
 def test_train_refuses_bad_requests(smoke_run, tmp_path, capsys):

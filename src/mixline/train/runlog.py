@@ -10,6 +10,7 @@ import threading
 from pathlib import Path
 
 from mixline.data.atomic import atomic_write_text
+from mixline.train import provenance
 
 
 class RunLog:
@@ -19,9 +20,10 @@ class RunLog:
         self.run_dir, self.tensorboard, self.writer = Path(run_dir), tensorboard, None
 
     def start(self, config: dict, history: list[dict]) -> None:
-        """config.json, and history.jsonl rewritten to mirror the checkpoint (a resumed run drops
-        what came after it)."""
+        """config.json, provenance.json (one more entry per start or resume), and history.jsonl
+        rewritten to mirror the checkpoint (a resumed run drops what came after it)."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        provenance.record(self.run_dir)
         atomic_write_text(self.run_dir / "config.json", json.dumps(config, indent=1))
         atomic_write_text(self.run_dir / "history.jsonl", "".join(json.dumps(r) + "\n" for r in history))
 

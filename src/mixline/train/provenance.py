@@ -1,0 +1,54 @@
+"""What produced a run: code version, libraries and machine, one entry per start or resume (a
+resumed run may continue on other code), kept in RUN_DIR/provenance.json."""
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import mixline
+from mixline.data.atomic import atomic_write_text
+
+SOURCE_DIR = Path(mixline.__file__).resolve().parent
+
+
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(["git", *args], cwd=SOURCE_DIR, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def current() -> dict:
+    """This process's code, libraries and machine (git fields are None outside a checkout)."""
+    import mujoco
+    import torch
+    top = _git("rev-parse", "--show-toplevel")
+    ours = top is not None and Path(top).resolve() / "src" / "mixline" == SOURCE_DIR  # not a repo around site-packages
+    status = _git("status", "--porcelain", "--untracked-files=no") if ours else None
+    return {
+        "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "mixline": mixline.__version__,
+        "git_commit": _git("rev-parse", "HEAD") if ours else None,
+        "git_dirty": None if status is None else bool(status),  # uncommitted changes to tracked files
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "mujoco": mujoco.__version__,
+        "host": platform.node(),
+        "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "argv": sys.argv,
+    }
+
+
+def record(run_dir: Path) -> list[dict]:
+    """Appends this process's entry to RUN_DIR/provenance.json (atomically); returns all entries."""
+    path = Path(run_dir) / "provenance.json"
+    entries = json.loads(path.read_text()) if path.exists() else []
+    entries.append(current())
+    atomic_write_text(path, json.dumps(entries, indent=1))
+    return entries
