@@ -59,6 +59,14 @@ def _const(name: str, like: torch.Tensor) -> torch.Tensor:
     return _DEVICE_CONSTANTS[key]
 
 
+def prepare_constants(device: torch.device, dtype: torch.dtype = torch.float64) -> None:
+    """Fills the constants cache for (device, dtype) up front: a compiled graph that filled it
+    while tracing would fail its guard on the dict at the next call and compile a second time."""
+    like = torch.empty(0, dtype=dtype, device=device)
+    for name in _CONSTANTS:
+        _const(name, like)
+
+
 def _once(st: CoffeeState, key: str, fn):
     """`fn(st)` computed once per state: several terms share the pad geometry."""
     cache = st.__dict__.setdefault("_reward_cache", {})

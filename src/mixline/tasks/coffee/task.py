@@ -79,6 +79,7 @@ class CoffeeTask(Task):
             # kernels: the physics threads idle meanwhile, and OpenMP threads spinning after a kernel
             # would take their cores. Shapes are fixed (num_envs): no dynamic shapes.
             opts = {"options": {"cpp.threads": 1}} if self.device.type == "cpu" else {}
+            rewards.prepare_constants(self.device)
             self._score_compiled = torch.compile(self._score, dynamic=False, **opts)
 
     def passive_actions(self) -> torch.Tensor | None:
@@ -202,7 +203,8 @@ class CoffeeTask(Task):
     def evaluate(self) -> StepResult:
         b = self.backend
         score = self._score_compiled or self._score
-        res, obs = score(b.qpos, b.qvel, b.site_xpos, b.site_xmat, b.sensordata, b.time, self.last_actions)
+        with torch.no_grad():  # one grad mode: the compiled graph guards on it
+            res, obs = score(b.qpos, b.qvel, b.site_xpos, b.site_xmat, b.sensordata, b.time, self.last_actions)
         self._evaluated = (b.generation, obs)  # observe() after this step returns it
         return res
 
