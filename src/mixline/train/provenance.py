@@ -24,18 +24,29 @@ def _git(*args: str) -> str | None:
     return out.stdout.strip() if out.returncode == 0 else None
 
 
+def _code_version() -> tuple[str | None, bool | None]:
+    """(commit, uncommitted changes to tracked files) of the checkout this package runs from."""
+    top = _git("rev-parse", "--show-toplevel")
+    if top is None or Path(top).resolve() / "src" / "mixline" != SOURCE_DIR:  # not a repo around site-packages
+        return None, None
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return _git("rev-parse", "HEAD"), None if status is None else bool(status)
+
+
+# Read when the training code is imported, so a long process (a sweep) records the code it runs,
+# not a checkout that moved on meanwhile.
+CODE_VERSION = _code_version()
+
+
 def current() -> dict:
     """This process's code, libraries and machine (git fields are None outside a checkout)."""
     import mujoco
     import torch
-    top = _git("rev-parse", "--show-toplevel")
-    ours = top is not None and Path(top).resolve() / "src" / "mixline" == SOURCE_DIR  # not a repo around site-packages
-    status = _git("status", "--porcelain", "--untracked-files=no") if ours else None
     return {
         "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "mixline": mixline.__version__,
-        "git_commit": _git("rev-parse", "HEAD") if ours else None,
-        "git_dirty": None if status is None else bool(status),  # uncommitted changes to tracked files
+        "git_commit": CODE_VERSION[0],
+        "git_dirty": CODE_VERSION[1],
         "python": platform.python_version(),
         "torch": torch.__version__,
         "mujoco": mujoco.__version__,
