@@ -90,3 +90,32 @@ def test_report_only_trains_nothing_and_reports_the_finished_runs(tmp_path, caps
     assert main(base + ["--seeds", "3", "--report-only"]) == 0  # seeds 1 and 2 were never run
     assert "| locomotion/ant | ppo | 1 | return " in capsys.readouterr().out
     assert not (tmp_path / "locomotion_ant" / "ppo" / "s1").exists()
+
+
+def test_welch_test_matches_the_hand_computed_statistic():
+    from mixline.report.ablation import welch
+    t, df, p = welch([1.0, 2.0, 3.0], [4.0, 5.0, 6.0])
+    # difference 3, standard error sqrt(1/3 + 1/3); equal variances and sizes: Welch d.o.f. = 4
+    assert t == pytest.approx(3 / (2 / 3) ** 0.5) and df == pytest.approx(4.0)
+    assert 0.02 < p < 0.05  # t(4) quantiles: 2.776 (p = 0.05) < 3.674 < 3.747 (p = 0.02)
+    assert welch([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])[2] == pytest.approx(1.0)
+
+
+def test_table_tests_each_arm_against_the_first_and_says_when_there_is_no_spread(tmp_path):
+    import json
+
+    from mixline.report.ablation import table
+    runs = {}
+    for algo, finals in (("ppo", (10.0, 20.0, 30.0)), ("ppo_cql", (40.0, 50.0, 60.0))):
+        runs[algo] = []
+        for s, final in enumerate(finals):
+            d = tmp_path / algo / f"s{s}"
+            d.mkdir(parents=True)
+            rows = [{"env_steps": 100 * (i + 1), "rollout/return": final, "rollout/success_rolling": 0.0,
+                     "rollout/subgoal_spoon_arm": final / 100, "rollout/subgoal_cup_arm": 0.0} for i in range(10)]
+            (d / "history.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+            runs[algo].append(d)
+    md = table({"coffee/grasp_lift": runs}, {})
+    assert "| coffee/grasp_lift | return | ppo_cql − ppo | 30 | t = 3.67, 4.0 d.o.f., p = 0.021 |" in md
+    assert "| coffee/grasp_lift | success | ppo_cql − ppo | 0 | no spread in either arm |" in md
+    assert "Welch" not in table({"coffee/grasp_lift": {"ppo": runs["ppo"]}}, {})  # one arm: nothing to test

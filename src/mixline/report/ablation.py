@@ -1,5 +1,6 @@
 """The PPO vs CQL+PPO ablation: runs per (task, algo, seed), learning curves with a 95% band over
-seeds (one panel per task), and a table of final returns and success with 95% intervals."""
+seeds (one panel per task), a table of final returns and success with 95% intervals, and each
+algo's difference from the first one with Welch's t-test."""
 from __future__ import annotations
 
 import math
@@ -81,6 +82,14 @@ def _fmt(x: float) -> str:
     return f"{x:.0f}" if abs(x) >= 100 else f"{x:.3g}"
 
 
+def welch(base, other) -> tuple[float, float, float]:
+    """(t, degrees of freedom, two-sided p) of Welch's unequal-variance t-test of mean(other) −
+    mean(base); seeds of different arms are independent runs. NaN where both arms have no spread."""
+    from scipy import stats
+    r = stats.ttest_ind(np.asarray(other, float), np.asarray(base, float), equal_var=False)
+    return float(r.statistic), float(r.df), float(r.pvalue)
+
+
 def table(runs: dict, wall: dict) -> str:
     lines = ["| task | algo | seeds | final (mean ± std over seeds, 95% CI) | per seed | env steps | wall-clock per run (min) |",
              "|---|---|---|---|---|---|---|"]
@@ -94,4 +103,22 @@ def table(runs: dict, wall: dict) -> str:
             lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {_fmt(m)} ± {_fmt(sd)} ({_fmt(lo)} to {_fmt(hi)}) | "
                          f"{', '.join(_fmt(x) for x in finals)} | {int(np.mean(steps))} | "
                          f"{np.mean(minutes):.1f} |")
-    return "\n".join(lines)
+    return "\n".join(lines + _differences(runs))
+
+
+def _differences(runs: dict) -> list[str]:
+    """Each further algo against the first one of its task, per metric (both with >= 2 seeds)."""
+    rows = []
+    for task, algos in runs.items():
+        (base, base_dirs), *others = algos.items()
+        for algo, dirs in others:
+            if len(base_dirs) < 2 or len(dirs) < 2:
+                continue
+            for key, label in metrics_of(task):
+                a, b = [final_value(d, key) for d in base_dirs], [final_value(d, key) for d in dirs]
+                t, df, p = welch(a, b)
+                test = "no spread in either arm" if math.isnan(t) else f"t = {t:.2f}, {df:.1f} d.o.f., p = {p:.2g}"
+                rows.append(f"| {task} | {label} | {algo} − {base} | {_fmt(float(np.mean(b) - np.mean(a)))} | {test} |")
+    if not rows:
+        return []
+    return ["", "| task | metric | arms | difference of means | Welch's t-test |", "|---|---|---|---|---|", *rows]
