@@ -119,3 +119,20 @@ def test_table_tests_each_arm_against_the_first_and_says_when_there_is_no_spread
     assert "| coffee/grasp_lift | return | ppo_cql − ppo | 30 | t = 3.67, 4.0 d.o.f., p = 0.021 |" in md
     assert "| coffee/grasp_lift | success | ppo_cql − ppo | 0 | no spread in either arm |" in md
     assert "Welch" not in table({"coffee/grasp_lift": {"ppo": runs["ppo"]}}, {})  # one arm: nothing to test
+
+
+def test_table_reports_how_the_constraint_behaved_in_cql_runs(tmp_path):
+    import json
+
+    from mixline.report.ablation import table
+    d = tmp_path / "ppo_cql" / "s0"
+    d.mkdir(parents=True)
+    rows = [{"env_steps": 100 * (i + 1), "rollout/return": 1.0, "cql/gap": g, "cql/alpha_prime": a}
+            for i, (g, a) in enumerate(((-1.0, 1.0), (0.5, 0.8), (-0.5, 0.6), (0.2, 0.7)))]
+    (d / "history.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    md = table({"locomotion/ant": {"ppo_cql": [d]}}, {})
+    assert "| locomotion/ant | ppo_cql | s0 | -0.2 | -1 to 0.5 | 50% | 0.6 to 1, 0.7 at the end |" in md
+    ppo = tmp_path / "ppo" / "s0"
+    ppo.mkdir(parents=True)
+    (ppo / "history.jsonl").write_text(json.dumps({"env_steps": 100, "rollout/return": 1.0}))
+    assert "gap" not in table({"locomotion/ant": {"ppo": [ppo]}}, {})  # no CQL term: no constraint table

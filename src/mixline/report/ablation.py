@@ -103,7 +103,7 @@ def table(runs: dict, wall: dict) -> str:
             lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {_fmt(m)} ± {_fmt(sd)} ({_fmt(lo)} to {_fmt(hi)}) | "
                          f"{', '.join(_fmt(x) for x in finals)} | {int(np.mean(steps))} | "
                          f"{np.mean(minutes):.1f} |")
-    return "\n".join(lines + _differences(runs))
+    return "\n".join(lines + _differences(runs) + _constraint(runs))
 
 
 def _differences(runs: dict) -> list[str]:
@@ -122,3 +122,22 @@ def _differences(runs: dict) -> list[str]:
     if not rows:
         return []
     return ["", "| task | metric | arms | difference of means | Welch's t-test |", "|---|---|---|---|---|", *rows]
+
+
+def _constraint(runs: dict) -> list[str]:
+    """Per CQL+PPO run: how the conservative constraint behaved (the iteration means of the gap
+    E_ρV − E_DV that the penalty acts on, and the dual variable α′)."""
+    rows = []
+    for task, algos in runs.items():
+        for algo, dirs in algos.items():
+            for d in dirs:
+                _, gap = series(d, "cql/gap")
+                _, alpha = series(d, "cql/alpha_prime")
+                if len(gap) == 0:
+                    continue
+                rows.append(f"| {task} | {algo} | {Path(d).name} | {gap.mean():.3g} | {gap.min():.3g} to {gap.max():.3g} | "
+                            f"{(gap > 0).mean():.0%} | {alpha.min():.2g} to {alpha.max():.2g}, {alpha[-1]:.2g} at the end |")
+    if not rows:
+        return []
+    return ["", "| task | algo | run | mean gap E_ρV − E_DV | gap range | iterations with gap > 0 | α′ |",
+            "|---|---|---|---|---|---|---|", *rows]
