@@ -136,3 +136,15 @@ def test_table_reports_how_the_constraint_behaved_in_cql_runs(tmp_path):
     ppo.mkdir(parents=True)
     (ppo / "history.jsonl").write_text(json.dumps({"env_steps": 100, "rollout/return": 1.0}))
     assert "gap" not in table({"locomotion/ant": {"ppo": [ppo]}}, {})  # no CQL term: no constraint table
+
+
+def test_an_unfinished_run_resumes_with_the_new_budget(tmp_path, capsys):
+    import json
+    base = ["ablation", "--tasks", "ant", "--algos", "ppo", "--seeds", "1", "--preset", "smoke", "--out", str(tmp_path),
+            "--set", "run.num_envs=2", "--set", "ppo.horizon=4", "--quiet"]
+    assert main(base + ["--set", "run.max_iterations=2"]) == 0
+    run = tmp_path / "locomotion_ant" / "ppo" / "s0"
+    (run / "done.json").unlink()  # as if stopped before its end: it has a checkpoint, no done.json
+    assert main(base + ["--task-set", "ant:run.max_iterations=4"]) == 0
+    assert json.loads((run / "done.json").read_text())["iterations"] == 4
+    assert [json.loads(r)["iteration"] for r in (run / "history.jsonl").read_text().splitlines()] == [1, 2, 3, 4]

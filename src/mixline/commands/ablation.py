@@ -15,7 +15,8 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "ablation", help="PPO vs CQL+PPO over tasks and seeds: learning curves and a table",
         description="Trains every (task, algo, seed) with `mixline train --preset PRESET --algo ALGO` one after "
-                    "another (a finished run is kept and skipped, an interrupted one resumed), then draws one "
+                    "another (a finished run is kept and skipped, an interrupted one resumed, with any new budget: "
+                    "run.max_iterations/max_minutes/stop_success), then draws one "
                     "panel per task (mean and 95%% t-band over seeds) and a table of final returns / success "
                     "(mean over the last 10%% of iterations, 95%% t-interval over seeds).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -38,6 +39,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
+    from mixline.commands.train import RESUME_KEYS
     from mixline.data.atomic import atomic_write_text
     from mixline.envs.registry import REGISTRY
     from mixline.pipeline import _cli
@@ -64,7 +66,10 @@ def run(args) -> int:
                     if not args.quiet:
                         print(f"[ablation] {t} {a} seed {s}", file=sys.stderr, flush=True)
                     sets = [x for kv in overrides[t, a] for x in ("--set", kv)]
-                    argv = (["train", "--run-dir", str(d), "--resume", "--quiet"]
+                    # a resumed run keeps its config except the budget keys, which may be raised
+                    budget = [x for kv in overrides[t, a] if kv.partition("=")[0].strip() in RESUME_KEYS
+                              for x in ("--set", kv)]
+                    argv = (["train", "--run-dir", str(d), "--resume", "--quiet", *budget]
                             if (d / "checkpoints" / "latest.pt").exists() else
                             ["train", "--task", t, "--preset", args.preset, "--algo", a, "--run-dir", str(d),
                              "--quiet", "--set", f"run.seed={s}", *sets])
