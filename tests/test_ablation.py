@@ -73,8 +73,9 @@ def test_table_gives_the_final_tenth_mean_std_and_interval_over_seeds(tmp_path):
 
 
 def test_an_interrupted_run_is_not_recorded_as_finished(tmp_path, monkeypatch):
-    import mixline.pipeline
-    monkeypatch.setattr(mixline.pipeline, "_cli", lambda argv: {"stop": "interrupted", "wall_clock_s": 1.0})
+    import mixline.commands.train
+    # what `mixline train` returns when SIGINT/SIGTERM stopped it (saved, resumable)
+    monkeypatch.setattr(mixline.commands.train, "run", lambda args: 130)
     args = ["ablation", "--tasks", "ant", "--algos", "ppo", "--seeds", "1", "--out", str(tmp_path), "--quiet"]
     assert main(args) == 130
     assert not (tmp_path / "locomotion_ant" / "ppo" / "s0" / "done.json").exists()

@@ -70,12 +70,15 @@ class RunRecipe:
         return apply_overrides(cls(), data, where="run preset")
 
 
-def _cli(argv: list[str]) -> dict:
-    """Run `mixline ARGV`, returning the JSON it printed (its last JSON document)."""
+def _cli(argv: list[str], interruptible: bool = False) -> dict:
+    """Run `mixline ARGV`, returning the JSON it printed (its last JSON document). `interruptible`:
+    exit 130 (stopped by a signal, saved and resumable) returns {"stop": "interrupted"}."""
     from mixline.cli import main
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         rc = main(argv)
+    if rc == 130 and interruptible:
+        return {"stop": "interrupted"}
     if rc != 0:
         raise RuntimeError(f"step failed (exit {rc}): mixline {' '.join(argv)}")
     text = buf.getvalue().strip()

@@ -73,7 +73,7 @@ def run(args) -> int:
                             if (d / "checkpoints" / "latest.pt").exists() else
                             ["train", "--task", t, "--preset", args.preset, "--algo", a, "--run-dir", str(d),
                              "--quiet", "--set", f"run.seed={s}", *sets])
-                    result = _cli(argv)
+                    result = _cli(argv, interruptible=True)
                     if result.get("stop") == "interrupted":  # signalled: saved, resumable, not finished
                         print(f"[ablation] interrupted in {d}; run the same command again to resume",
                               file=sys.stderr, flush=True)
