@@ -93,9 +93,12 @@ def welch(base, other) -> tuple[float, float, float]:
 def table(runs: dict, wall: dict) -> str:
     lines = ["| task | algo | seeds | final (mean ± std over seeds, 95% CI) | per seed | env steps | wall-clock per run (min) |",
              "|---|---|---|---|---|---|---|"]
+    # {(task, algo, history key): each seed's final value}, read once for both tables
+    finals_of = {(task, algo, key): [final_value(d, key) for d in dirs]
+                 for task, algos in runs.items() for algo, dirs in algos.items() for key, _ in metrics_of(task)}
     for task, algos in runs.items():
         for (key, label), (algo, dirs) in ((metric, a) for metric in metrics_of(task) for a in algos.items()):
-            finals = [final_value(d, key) for d in dirs]
+            finals = finals_of[task, algo, key]
             m, lo, hi = mean_ci(finals)
             steps = [series(d, key)[0][-1] if len(series(d, key)[0]) else 0 for d in dirs]
             minutes = [wall.get(str(d), float("nan")) / 60 for d in dirs]
@@ -103,10 +106,10 @@ def table(runs: dict, wall: dict) -> str:
             lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {_fmt(m)} ± {_fmt(sd)} ({_fmt(lo)} to {_fmt(hi)}) | "
                          f"{', '.join(_fmt(x) for x in finals)} | {int(np.mean(steps))} | "
                          f"{np.mean(minutes):.1f} |")
-    return "\n".join(lines + _differences(runs) + _constraint(runs))
+    return "\n".join(lines + _differences(runs, finals_of) + _constraint(runs))
 
 
-def _differences(runs: dict) -> list[str]:
+def _differences(runs: dict, finals_of: dict) -> list[str]:
     """Each further algo against the first one of its task, per metric (both with >= 2 seeds)."""
     rows = []
     for task, algos in runs.items():
@@ -115,7 +118,7 @@ def _differences(runs: dict) -> list[str]:
             if len(base_dirs) < 2 or len(dirs) < 2:
                 continue
             for key, label in metrics_of(task):
-                a, b = [final_value(d, key) for d in base_dirs], [final_value(d, key) for d in dirs]
+                a, b = finals_of[task, base, key], finals_of[task, algo, key]
                 t, df, p = welch(a, b)
                 test = "no spread in either arm" if math.isnan(t) else f"t = {t:.2f}, {df:.1f} d.o.f., p = {p:.2g}"
                 rows.append(f"| {task} | {label} | {algo} − {base} | {_fmt(float(np.mean(b) - np.mean(a)))} | {test} |")
