@@ -21,10 +21,10 @@ ENV = dict(gripper="auto", truncate_on_success=True, w_grasp_pose=4.0, w_lift=10
            group_rewards=True)
 
 
-def record(out: str, steps: int = 120, n: int = 16) -> None:
+def record(out: str, env_overrides: dict, steps: int = 120, n: int = 16) -> None:
     import mixline
     from mixline.train.export import load_policy
-    env = mixline.make_env("coffee/grasp_lift", n, seed=0, num_threads=1, **ENV)
+    env = mixline.make_env("coffee/grasp_lift", n, seed=0, num_threads=1, **{**ENV, **env_overrides})
     policy, _, _ = load_policy(POLICY)
     g = torch.Generator().manual_seed(0)
     obs = env.reset()
@@ -59,11 +59,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"))
+    ap.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                    help="env override for --out, e.g. hold_radius=0 (a float)")
     args = ap.parse_args()
     if args.compare:
         compare(*args.compare)
     elif args.out:
-        record(args.out)
+        record(args.out, {k: float(v) for k, v in (kv.split("=", 1) for kv in args.env)})
     else:
         ap.error("give --out FILE or --compare A B")
 
