@@ -3,7 +3,7 @@
     python benchmarks/grasp_lift_arms.py RUN_DIR_OR_CHECKPOINT [--envs 64] [--steps 600] [--seed 123]
 
 Runs the policy as `mixline eval` does (deterministic, the wait rule as trained, the env config it
-was trained with) and prints, per arm:
+was trained with, from the home pose) and prints, per arm:
 - its closest approach to its grasp site per env (median and 10-90% range), with the angles
   between the TCP's finger and approach axes and the grasp frame's at that moment;
 - the share of envs whose pads ever got around the object (`around` = 1.5, when the auto gripper
@@ -31,7 +31,9 @@ def main() -> None:
     from mixline.train.runner import make_train_env
 
     lp = LoadedPolicy(args.checkpoint)
-    env = make_train_env(lp.cfg, num_envs=args.envs, seed=args.seed)
+    cfg = lp.cfg
+    cfg.env = {k: v for k, v in cfg.env.items() if k not in ("state_bank", "state_bank_fraction")}  # home starts
+    env = make_train_env(cfg, num_envs=args.envs, seed=args.seed)
     actor = lp.actor(env)
     env.reset()
     n = args.envs

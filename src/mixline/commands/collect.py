@@ -13,8 +13,8 @@ from mixline.config import ConfigError
 
 STAGES = ("grasp_lift", "insert", "stir")
 # Stage-task keys of a policy's training env config that do not carry over to the full task.
-STAGE_ONLY_KEYS = ("stage", "episode_length", "state_bank", "truncate_on_success", "terminate_on_success",
-                   "num_threads")
+STAGE_ONLY_KEYS = ("stage", "episode_length", "state_bank", "state_bank_fraction", "truncate_on_success",
+                   "terminate_on_success", "num_threads")
 
 
 def add_parser(subparsers) -> None:

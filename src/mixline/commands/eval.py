@@ -62,6 +62,7 @@ def run(args) -> int:
     env_kw = {**(loaded.env if same_family else {}), **sets.get("env", {}), "num_threads": args.threads}
     if task.startswith("coffee/"):  # stage tasks: an episode ends at its success
         env_kw.update(terminate_on_success=True, truncate_on_success=False)
+    env_kw.pop("state_bank_fraction", None)  # a training aid: evaluation uses the task's own starts
     if args.state_bank:
         env_kw["state_bank"] = args.state_bank
     if task.split("/")[-1] not in ("insert", "stir"):

@@ -9,6 +9,7 @@ from pathlib import Path
 from mixline.config import ConfigError
 
 STAGE_CHAIN = {"coffee/insert": "grasp_lift", "coffee/stir": "insert"}
+TRAJECTORY_BANK_EPISODES = 128  # grasp_lift: ~47 states each (every 4th step of ~190)
 
 
 def add_parser(subparsers) -> None:
@@ -30,8 +31,11 @@ def add_parser(subparsers) -> None:
                    help="ppo_cql: CQL+PPO (ppo.cql=true; D = ppo.cql_dataset or the agent's own earlier rollouts)")
     p.add_argument("--bank-from", choices=("expert",), default=None,
                    help="insert/stir: build the start state bank with the scripted expert "
-                        "(otherwise pass --set env.state_bank=FILE, e.g. from `mixline eval --save-bank`)")
-    p.add_argument("--bank-episodes", type=int, default=512, help="expert episodes for --bank-from")
+                        "(otherwise pass --set env.state_bank=FILE, e.g. from `mixline eval --save-bank`); "
+                        "grasp_lift: start env.state_bank_fraction of the episodes from states along expert episodes "
+                        "(built without this flag too when the fraction is below 1)")
+    p.add_argument("--bank-episodes", type=int, default=None,
+                   help=f"expert episodes for the bank (default: 512; grasp_lift: {TRAJECTORY_BANK_EPISODES})")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -42,6 +46,30 @@ RESUME_KEYS = {"run.max_iterations", "run.max_minutes", "run.stop_success", "run
 def _default_run_dir(cfg) -> Path:
     wait = "" if cfg.wait.mode == "on" else "-nowait"
     return Path("runs") / "train" / f"{cfg.task.split('/')[-1]}-{cfg.preset}{wait}-s{cfg.run.seed}"
+
+
+def _with_expert_bank(cfg, run_dir: Path, episodes: int, log):
+    """`cfg` with env.state_bank = a bank built by the scripted expert under run_dir: end states of
+    the previous stage for insert/stir; for grasp_lift, states along its own expert episodes, from
+    which env.state_bank_fraction (< 1) of the episodes start."""
+    from mixline.control.expert import build_bank, build_trajectory_bank
+    from mixline.train.config import TrainConfig
+    bank = run_dir / "start_bank.npz"
+    seed, envs = cfg.run.seed + 1000, min(64, episodes)
+    if cfg.task in STAGE_CHAIN:
+        log(f"building the start bank with the scripted expert -> {bank}")
+        build_bank(STAGE_CHAIN[cfg.task], bank, episodes, envs, seed, log)
+    elif cfg.task == "coffee/grasp_lift":
+        if cfg.env.get("state_bank_fraction", 1.0) >= 1:
+            raise ConfigError("--bank-from expert on coffee/grasp_lift starts some episodes from states along "
+                              "expert episodes: set env.state_bank_fraction below 1 (the share of them)")
+        log(f"building a bank of states along expert episodes -> {bank}")
+        build_trajectory_bank("grasp_lift", bank, episodes, envs, seed, log=log, gripper=cfg.env.get("gripper", "auto"))
+    else:
+        raise ConfigError(f"--bank-from expert is for coffee/grasp_lift, insert and stir, not {cfg.task}")
+    d = cfg.to_dict()
+    d["env"] = {**cfg.env, "state_bank": str(bank)}
+    return TrainConfig.from_dict(d)
 
 
 def run(args) -> int:
@@ -81,19 +109,16 @@ def run(args) -> int:
         if (run_dir / "checkpoints" / "latest.pt").exists():
             raise ConfigError(f"run folder {run_dir} already holds a checkpoint; pass --resume to continue it "
                               "or --run-dir for a new run")
-        if cfg.task in STAGE_CHAIN and not cfg.env.get("state_bank"):
-            if args.bank_from != "expert":
-                raise ConfigError(f"{cfg.task} starts from end states of coffee/{STAGE_CHAIN[cfg.task]}: pass "
-                                  "--set env.state_bank=FILE (e.g. from `mixline eval CKPT --save-bank FILE`) "
-                                  "or --bank-from expert")
-            from mixline.control.expert import build_bank
-            bank = run_dir / "start_bank.npz"
-            log(f"building the start bank with the scripted expert -> {bank}")
-            build_bank(STAGE_CHAIN[cfg.task], bank, args.bank_episodes, min(64, args.bank_episodes),
-                       cfg.run.seed + 1000, log)
-            d = cfg.to_dict()
-            d["env"] = {**cfg.env, "state_bank": str(bank)}
-            cfg = TrainConfig.from_dict(d)
+        if cfg.task in STAGE_CHAIN and not cfg.env.get("state_bank") and args.bank_from != "expert":
+            raise ConfigError(f"{cfg.task} starts from end states of coffee/{STAGE_CHAIN[cfg.task]}: pass "
+                              "--set env.state_bank=FILE (e.g. from `mixline eval CKPT --save-bank FILE`) "
+                              "or --bank-from expert")
+        # grasp_lift with env.state_bank_fraction < 1 (the cpu preset) starts that share of its
+        # episodes from states along expert episodes, built here unless a bank is given
+        along = cfg.task == "coffee/grasp_lift" and cfg.env.get("state_bank_fraction", 1.0) < 1
+        if (args.bank_from == "expert" or along) and not cfg.env.get("state_bank"):
+            episodes = args.bank_episodes or (TRAJECTORY_BANK_EPISODES if cfg.task == "coffee/grasp_lift" else 512)
+            cfg = _with_expert_bank(cfg, run_dir, episodes, log)
 
     runner = OnPolicyRunner(cfg, run_dir, log=log)
     if ckpt is not None:

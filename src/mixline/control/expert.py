@@ -451,3 +451,55 @@ def build_bank(stage: str, path, episodes: int, num_envs: int, seed: int, log=No
     finally:
         env.close()
     return summaries
+
+
+def build_trajectory_bank(stage: str, path, episodes: int, num_envs: int, seed: int, every: int = 4,
+                          log=None, cfg: ExpertConfig = ExpertConfig(), **env_kw) -> dict:
+    """A state bank of states *along* successful expert episodes of `stage` (every `every`-th
+    control step after the first), to start some training episodes of that same stage from
+    (`env.state_bank_fraction`): PPO then meets the states near a grasp early instead of having to
+    find them from the home pose. Returns the run's summary."""
+    import numpy as np
+
+    from mixline.data.state_bank import StateBank, model_signature
+    from mixline.envs.registry import make_env
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    env = make_env(f"coffee/{stage}", num_envs=num_envs, seed=seed, terminate_on_success=True, **env_kw)
+    n, all_ids = env.num_envs, torch.arange(env.num_envs)
+    episode = torch.zeros(n, dtype=torch.long)  # per env: the index of its running episode
+    snaps = []  # (episode index per env, mid-episode mask, states, targets)
+    succeeded = set()  # (env, episode) pairs that ended in success
+
+    def on_step(step: int) -> None:
+        info = env.last_info
+        if info is not None and "episode" in info:
+            ep = info["episode"]
+            for i, ok in zip(ep["env_ids"].tolist(), ep["success"].tolist()):
+                if ok:
+                    succeeded.add((i, int(episode[i])))
+            episode[ep["env_ids"].cpu()] += 1
+        if step > 0 and step % every == 0:
+            mid = env.episode_step.cpu() > 0  # a world reset this step is at its home pose
+            snaps.append((episode.clone(), mid, env.backend.get_state(all_ids), env.task.targets.cpu().numpy().copy()))
+
+    try:
+        run = run_episodes(env, CoffeeExpert(env, cfg), episodes, on_step=on_step)
+        keep_s, keep_t = [], []
+        for ep_idx, mid, states, targets in snaps:
+            rows = [i for i in range(n) if mid[i] and (i, int(ep_idx[i])) in succeeded]
+            keep_s.append(states[rows])
+            keep_t.append(targets[rows])
+        states, targets = np.concatenate(keep_s), np.concatenate(keep_t)
+        if not len(states):
+            from mixline.config import ConfigError
+            raise ConfigError(f"no successful expert coffee/{stage} episodes to take start states from")
+        StateBank(states, targets, model_signature(env.mj_model),
+                  {"source": f"mixline expert coffee/{stage}, states along successful episodes every {every} steps",
+                   "seed": seed, "episodes": run.episodes}).save(path)
+        if log:
+            log(f"trajectory bank {stage}: {len(states)} states from {sum(run.success)}/{run.episodes} "
+                f"successful expert episodes -> {path}")
+        return summarize(run, stage)
+    finally:
+        env.close()

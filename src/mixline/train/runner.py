@@ -110,7 +110,7 @@ class OnPolicyRunner:
         st.clear()
         n = env.num_envs
         term_sums: dict[str, torch.Tensor] = {}
-        episodes = {"return": [], "length": [], "success": [], "reached": [], "failure": []}
+        episodes = {"return": [], "length": [], "success": [], "reached": [], "failure": [], "bank_start": []}
         sim_s = 0.0
         faults = 0
         obs = self.obs
@@ -146,6 +146,8 @@ class OnPolicyRunner:
                 episodes["reached"].append(self.reached[ids].clone())
                 fails = [v[ids] for k, v in info.items() if k.startswith("failure/")]
                 episodes["failure"].append(torch.stack(fails, 1) if fails else torch.zeros((len(ids), 0)))
+                if "bank_start" in info:  # episodes begun from a state bank mixed with home starts
+                    episodes["bank_start"].append(info["bank_start"][ids])
                 self.reached[ids] = False
             self.subgoal = current_subgoal(info)
             obs = next_obs
@@ -187,6 +189,11 @@ class OnPolicyRunner:
         self.env_steps += self.storage.horizon * self.env.num_envs * distributed.world_size()
         self.elapsed_s += t2 - t0
         ep = ro["episodes"]
+        bank_start = ep.pop("bank_start", None)
+        if bank_start is not None:
+            # Success rates (and the stop rule) count home starts only: a bank start near the goal
+            # would inflate them.
+            ep = {k: v[~bank_start] for k, v in ep.items()} if bool((~bank_start).any()) else {}
         record = {"iteration": self.iteration, "env_steps": self.env_steps, "elapsed_s": round(self.elapsed_s, 3),
                   "wait/phase": self.wait.phase, "wait/phase_name": self.wait.phase_name}
         if ep:
@@ -200,6 +207,8 @@ class OnPolicyRunner:
                 record[f"rollout/subgoal_{name}"] = float(ep["reached"][:, k].float().mean())
             for k, name in enumerate(ro["failure_names"]):
                 record[f"failure/{name}"] = float(ep["failure"][:, k].float().mean())
+        if bank_start is not None:
+            record["rollout/bank_episodes"] = int(bank_start.sum())
         record["rollout/success_rolling"] = (sum(self.recent_success) / len(self.recent_success)
                                              if self.recent_success else 0.0)
         record["wait/phase_success"] = self.wait.success_rate

@@ -42,6 +42,10 @@ class CoffeeConfig:
     # first step; results equal the eager ones (bit-identical in tests/test_env_api.py).
     compiled: bool = False
     state_bank: str = ""  # .npz of saved full physics states to reset from (instead of the home pose)
+    # Share of resets drawn from state_bank; the others start at the home pose. Below 1: a stage trained
+    # partly from states along expert episodes of itself (`mixline train --bank-from expert` on
+    # grasp_lift); such episodes are left out of the training success rates (info["bank_start"]).
+    state_bank_fraction: float = 1.0
     # Stage-1 success: both objects held by both fingers of their gripper and lifted this high
     # above their rest height, for this many consecutive control steps.
     lift_height: float = 0.10
@@ -108,6 +112,8 @@ class CoffeeConfig:
         require(self.control_dt > 0, f"config key 'control_dt' must be > 0, got {self.control_dt}")
         require(self.substeps > 0, f"config key 'substeps' must be > 0, got {self.substeps}")
         require(self.action_scale > 0, f"config key 'action_scale' must be > 0, got {self.action_scale}")
+        require(0 <= self.state_bank_fraction <= 1,
+                f"config key 'state_bank_fraction' must be in [0, 1], got {self.state_bank_fraction}")
         require(self.joint_noise >= 0, f"config key 'joint_noise' must be >= 0, got {self.joint_noise}")
         require(self.obs_clip > 0, f"config key 'obs_clip' must be > 0, got {self.obs_clip}")
         require(self.num_threads >= 0, f"config key 'num_threads' must be >= 0, got {self.num_threads}")

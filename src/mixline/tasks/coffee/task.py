@@ -29,7 +29,7 @@ class CoffeeTask(Task):
     action_dim = ACTION_DIM
     action_groups = {"spoon_arm": list(range(9)), "cup_arm": list(range(9, 18))}
     state_attrs = ("targets", "unheld", "last_actions", "time_seen", "progress.streak", "progress.stage_reached",
-                   "progress.stir_angle", "progress.prev_angle", "progress.was_stirring")
+                   "progress.stir_angle", "progress.prev_angle", "progress.was_stirring", "bank_start")
 
     def __init__(self, cfg: CoffeeConfig, backend):
         self.cfg = cfg
@@ -63,6 +63,7 @@ class CoffeeTask(Task):
         self.time_seen = backend.time.clone()
         self.rest_z = torch.tensor([scene.SPOON_POS[2], scene.CUP_POS[2]], dtype=torch.float64, device=dev)
         self.bank = StateBank.load(cfg.state_bank, m) if cfg.state_bank else None
+        self.bank_start = torch.zeros(n, dtype=torch.bool, device=dev)  # each episode: began from the bank
         if self.bank is not None and self.bank.targets.shape[1] != ACTION_DIM:
             raise ConfigError(f"state bank '{cfg.state_bank}' holds {self.bank.targets.shape[1]} joint targets, "
                               f"this task has {ACTION_DIM}")
@@ -94,13 +95,25 @@ class CoffeeTask(Task):
         n = len(env_ids)
         if n == 0:
             return
+        from_bank = torch.zeros(n, dtype=torch.bool, device=env_ids.device)
         if self.bank is not None:
-            rows = self.bank.sample(n, generator)
-            self.backend.set_state(env_ids, self.bank.states[rows])
-            self.targets[env_ids] = torch.as_tensor(self.bank.targets[rows], device=self.device)
-            self.backend.ctrl[env_ids] = self.targets[env_ids]
-            self.after_reset(env_ids)
-            return
+            f = self.cfg.state_bank_fraction  # no draw at 1: runs from a bank alone replay as before
+            from_bank[:] = True if f >= 1 else (torch.rand(n, generator=generator, device=self.device) < f).to(env_ids.device)
+        self.bank_start[env_ids] = from_bank
+        ids = env_ids[from_bank]
+        if len(ids):
+            rows = self.bank.sample(len(ids), generator)
+            self.backend.set_state(ids, self.bank.states[rows])
+            self.targets[ids] = torch.as_tensor(self.bank.targets[rows], device=self.device)
+            self.backend.ctrl[ids] = self.targets[ids]
+        ids = env_ids[~from_bank]
+        if len(ids):
+            self._reset_home(ids, generator)
+        self.after_reset(env_ids)
+
+    def _reset_home(self, env_ids: torch.Tensor, generator: torch.Generator) -> None:
+        """Arms at the home pose plus uniform joint noise, fingers open, objects at rest."""
+        n = len(env_ids)
         noise = (torch.rand((n, ACTION_DIM), generator=generator, dtype=torch.float64, device=self.device)
                  * 2 - 1) * self.cfg.joint_noise * self.revolute  # fingers start open
         arm_q = torch.clamp(self.home_q + noise, self.q_low, self.q_high)
@@ -109,7 +122,6 @@ class CoffeeTask(Task):
         qvel = torch.zeros((n, self.backend.model.nv), dtype=torch.float64, device=self.device)
         self.targets[env_ids] = arm_q
         self.backend.reset_to(env_ids, qpos.cpu().numpy(), qvel.cpu().numpy(), arm_q.cpu().numpy())
-        self.after_reset(env_ids)
 
     def after_reset(self, env_ids: torch.Tensor) -> None:
         """Clear per-episode bookkeeping of envs whose physics state was just replaced."""
@@ -155,7 +167,8 @@ class CoffeeTask(Task):
         return st.held | (st.grip_distance < self.cfg.hold_radius)
 
     def load_state_dict(self, d: dict) -> None:
-        super().load_state_dict(d)
+        # checkpoints from before state_bank_fraction: every episode began as the config says
+        super().load_state_dict({"bank_start": torch.full_like(self.bank_start, self.bank is not None), **d})
         self._grip_stale[:] = True
 
     # -- observation ------------------------------------------------------------------------
@@ -268,6 +281,8 @@ class CoffeeTask(Task):
         if c.gripper == "auto":
             self._grip_ready = self._gripper_ready(st)
             self._grip_stale.zero_()
+        if self.bank is not None:
+            extras["bank_start"] = self.bank_start.clone()  # learners leave these out of success rates
         extras.update({"failure": failure, "stage_reached": prog.stage_reached.clone(),
                        **{f"failure/{k}": v for k, v in fails.items()}})
         return StepResult(reward=reward, terminated=terminated, success=succeeded, terms=terms, extras=extras,
