@@ -4,6 +4,7 @@
 
 Runs the policy as `mixline eval` does (deterministic, the wait rule as trained, the env config it
 was trained with, from the home pose) and prints, per arm:
+- how far its TCP frame starts from the grasp frame at the home pose;
 - its closest approach to its grasp site per env (median and 10-90% range), with the angles
   between the TCP's finger and approach axes and the grasp frame's at that moment;
 - the share of envs whose pads ever got around the object (`around` = 1.5, when the auto gripper
@@ -16,6 +17,11 @@ import argparse
 import math
 
 import torch
+
+
+def _axis_pairs(cos: torch.Tensor) -> torch.Tensor:
+    """Finger-axis cosines either way round (the gripper is symmetric), approach-axis cosines as they are."""
+    return torch.stack([cos[..., 0].abs(), cos[..., 1]], -1)
 
 
 def main() -> None:
@@ -31,11 +37,15 @@ def main() -> None:
     from mixline.train.runner import make_train_env
 
     lp = LoadedPolicy(args.checkpoint)
-    cfg = lp.cfg
-    cfg.env = {k: v for k, v in cfg.env.items() if k not in ("state_bank", "state_bank_fraction")}  # home starts
+    import dataclasses
+    cfg = dataclasses.replace(lp.cfg, env={k: v for k, v in lp.cfg.env.items()
+                                           if k not in ("state_bank", "state_bank_fraction")})  # home starts
     env = make_train_env(cfg, num_envs=args.envs, seed=args.seed)
     actor = lp.actor(env)
     env.reset()
+    home = torch.rad2deg(torch.acos(_axis_pairs(rewards._axis_cosines(env.task.state())).clamp(-1, 1)))
+    print("at the home pose (median over envs), degrees off the grasp frame (finger, approach axis):",
+          {arm: [round(x, 1) for x in home[:, k].median(0).values.tolist()] for k, arm in enumerate(("spoon", "cup"))})
     n = args.envs
     closest = torch.full((n, 2), math.inf, dtype=torch.float64)
     angles_at_closest = torch.zeros(n, 2, 2, dtype=torch.float64)  # (finger axis, approach axis), degrees
@@ -58,7 +68,7 @@ def main() -> None:
         ended["cup low"] += int((failed & (low[:, 1] < -0.01)).sum())
         st = env.task.state()  # after the auto-reset: rows of `done` are new episodes
         cos = rewards._axis_cosines(st)  # (N, 2 arms, (finger, approach))
-        deg = torch.rad2deg(torch.acos(torch.stack([cos[..., 0].abs(), cos[..., 1]], -1).clamp(-1, 1)))
+        deg = torch.rad2deg(torch.acos(_axis_pairs(cos).clamp(-1, 1)))
         d = st.grip_distance
         nearer = (d < closest) & ~done[:, None]
         closest = torch.where(nearer, d, closest)
