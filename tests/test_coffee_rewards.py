@@ -90,6 +90,26 @@ def test_reach_slopes_all_the_way_from_the_home_distance(st, cfg):
     assert vals[1] - vals[0] > 0.05  # where the reference kernel is flat (0.95 vs 0.99)
 
 
+def test_reach_lever_pays_an_aligned_hand_farther_out_over_a_rolled_one_nearer(st, cfg):
+    import dataclasses
+    g = at_grasp(st)
+    z = g.grip_rot[..., 2]  # approach axes
+
+    def cup_reach(c, back, roll_deg):
+        a = math.radians(roll_deg)
+        roll = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]],
+                            dtype=torch.float64)  # about the TCP's own approach axis
+        return float(R.reach(g.replace(grip_pos=g.grip_pos - back * z, grip_rot=g.grip_rot @ roll), c)[0, 1])
+
+    # the stuck pose of docs/RESULTS.md: rolled 45 deg at 2.5 cm, against aligned at 5 cm
+    assert cup_reach(cfg, 0.025, 45) > cup_reach(cfg, 0.05, 0)  # distance alone prefers the rolled hand
+    lever = dataclasses.replace(cfg, reach_lever=0.05)
+    assert cup_reach(lever, 0.025, 45) < cup_reach(lever, 0.05, 0)
+    assert cup_reach(lever, 0.0, 0) == pytest.approx(1.0)  # the grasp pose still pays in full
+    with pytest.raises(ConfigError, match="reach_lever"):
+        mixline.make_env("coffee/grasp_lift", 1, reach_lever=-1.0)
+
+
 def test_grasp_pose_peaks_only_in_the_exact_grasp_pose(st, cfg):
     g = at_grasp(st)
     best = f(R.grasp_pose(g, cfg))

@@ -76,6 +76,7 @@ class CoffeeConfig:
     insert_target_depth: float = 0.04  # m below the rim where insert_depth saturates
     stage_bonus: float = 1.0  # full task: margin by which a later stage out-pays an earlier one, per step
     reach_scale: float = 0.1  # m: length scale of the reach term's tanh kernel
+    reach_lever: float = 0.0  # m per rad: angle errors added to the reach distance (0 = distance only)
     grasp_pose_scale: float = 0.02  # m: length scale of the grasp_pose term (distance + lever x angles)
     grasp_pose_lever: float = 0.05  # m per rad: how much an angle error counts against the distance
     w_distance: float = 2.0  # stage 1 (reference weights, lift re-scaled; reach added)
@@ -129,6 +130,7 @@ class CoffeeConfig:
                 f"config key 'insert_approach_scale' must be > 0, got {self.insert_approach_scale}")
         require(self.reach_scale > 0, f"config key 'reach_scale' must be > 0, got {self.reach_scale}")
         require(self.grasp_pose_scale > 0, f"config key 'grasp_pose_scale' must be > 0, got {self.grasp_pose_scale}")
+        require(self.reach_lever >= 0, f"config key 'reach_lever' must be >= 0, got {self.reach_lever}")
         require(self.grasp_pose_lever >= 0, f"config key 'grasp_pose_lever' must be >= 0, got {self.grasp_pose_lever}")
         require(self.stir_max_force > 0, f"config key 'stir_max_force' must be > 0, got {self.stir_max_force}")
         for key in self.__dataclass_fields__:

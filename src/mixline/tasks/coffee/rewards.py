@@ -88,10 +88,16 @@ def distance(st: CoffeeState, cfg=None, ctx=None) -> torch.Tensor:
 
 
 def reach(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
-    """1 - tanh(d / reach_scale) per arm: a slope over the whole approach. The reference kernel
-    above is flat between the home pose (TCP 11-16 cm from the grasp sites) and its 6 cm step
-    (0.95 vs 0.99), so alone it gives PPO nothing to climb there."""
-    return torch.rsub(torch.tanh(st.grip_distance / cfg.reach_scale), 1.0)
+    """1 - tanh(e / reach_scale) per arm, e = d + reach_lever·(θ_approach + θ_fingers): a slope over
+    the whole approach. The reference kernel above is flat between the home pose (TCP 11-16 cm from
+    the grasp sites) and its 6 cm step (0.95 vs 0.99), so alone it gives PPO nothing to climb there.
+    With reach_lever > 0 a turned hand counts as farther away: by distance alone, a cup hand rolled
+    45° at 2.5 cm (one pad over the rim, so it can never close around the cup) out-paid an aligned
+    one at 5 cm, and stage-1 runs settled there (docs/RESULTS.md)."""
+    e = st.grip_distance
+    if cfg.reach_lever:
+        e = e + cfg.reach_lever * _axis_angles(st).sum(-1)
+    return torch.rsub(torch.tanh(e / cfg.reach_scale), 1.0)
 
 
 def target_grip_rot(st: CoffeeState) -> torch.Tensor:
@@ -135,11 +141,15 @@ def grasp_pose(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     reach kernel is nearly flat in the last centimetre and the rotation kernel (squared cosines) in
     the last 15 degrees, where a hand hovering just off the grasp pose with a slightly turned or
     tilted gripper has its pads beside the handle or on the cup's rim instead of around it."""
-    c = _axis_cosines(st)
-    cos_z = c[..., 1].clamp(-1.0, 1.0)
-    cos_y = c[..., 0].abs().clamp(max=1.0)
-    e = st.grip_distance + cfg.grasp_pose_lever * (torch.acos(cos_z) + torch.acos(cos_y))
+    e = st.grip_distance + cfg.grasp_pose_lever * _axis_angles(st).sum(-1)
     return torch.rsub(torch.tanh(e / cfg.grasp_pose_scale), 1.0)
+
+
+def _axis_angles(st: CoffeeState) -> torch.Tensor:
+    """(N, 2 arms, 2) angles (rad) between the TCP's and the target's finger axes (either
+    direction: the gripper is symmetric) and approach axes."""
+    c = _axis_cosines(st)
+    return torch.stack([torch.acos(c[..., 0].abs().clamp(max=1.0)), torch.acos(c[..., 1].clamp(-1.0, 1.0))], -1)
 
 
 CLOSING = 1  # index of the closing axis in the coordinates of `_pads_in_object`
