@@ -135,3 +135,17 @@ def test_eval_on_warp_prints_clean_json(capsys):
                  "--json", "--quiet"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["episodes"] == 2 and out["env_config"]["episode_length"] == 5
+
+
+def test_quat_to_mat_matches_mujoco():
+    # mujoco-warp >= 4.1 keeps site frames as quaternions; the backend turns them into MuJoCo's xmat
+    import mujoco
+    import numpy as np
+
+    from mixline.sim.warp import quat_to_mat
+    q = torch.randn(20, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    q = q / q.norm(dim=-1, keepdim=True)
+    for row, mat in zip(q.numpy(), quat_to_mat(q).numpy()):
+        ref = np.zeros(9)
+        mujoco.mju_quat2Mat(ref, row)
+        np.testing.assert_allclose(mat.reshape(-1), ref, atol=1e-12)

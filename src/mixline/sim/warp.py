@@ -52,6 +52,16 @@ def buffer_sizes(model: mujoco.MjModel, contacts_per_world: int | None = None) -
     return ncon, ncon * per_contact + 6 * model.neq + limited
 
 
+
+def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
+    """(..., 4) unit quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices (MuJoCo's mju_quat2Mat)."""
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z,
+    ], -1).unflatten(-1, (3, 3))
+
 class WarpBackend:
     """N MuJoCo Warp worlds of one model on one Warp device ("cuda:K" or "cpu")."""
 
@@ -85,7 +95,11 @@ class WarpBackend:
         t = wp.to_torch
         self.qpos, self.qvel, self.ctrl = t(d.qpos), t(d.qvel), t(d.ctrl)
         self.site_xpos = t(d.site_xpos)
-        self.site_xmat = t(d.site_xmat).view(num_envs, model.nsite, 9)
+        # mujoco-warp < 4.1 keeps site frames as matrices; 4.1 as quaternions, turned into the
+        # matrices the tasks read (MuJoCo's row-major xmat) after every step and forward
+        self._site_xquat = None if hasattr(d, "site_xmat") else t(d.site_xquat)
+        self.site_xmat = (t(d.site_xmat).view(num_envs, model.nsite, 9) if self._site_xquat is None else
+                          torch.zeros((num_envs, model.nsite, 9), dtype=self.site_xpos.dtype, device=self.device))
         self.sensordata, self.time = t(d.sensordata), t(d.time)
         for name in extra:
             if not hasattr(d, name) or hasattr(self, name):
@@ -120,7 +134,12 @@ class WarpBackend:
                         self._launch()
                     self._graph = cap.graph
                 wp.capture_launch(self._graph)
+        self._sync_site_frames()
         self.check_overflow()
+
+    def _sync_site_frames(self) -> None:
+        if self._site_xquat is not None:
+            self.site_xmat.copy_(quat_to_mat(self._site_xquat).flatten(-2))
 
     def check_overflow(self) -> None:
         """Raise if a buffer overflowed this step (contacts or constraint rows were dropped).
@@ -146,6 +165,7 @@ class WarpBackend:
         # step starts from (qpos, qvel, warm start) is untouched.
         with self._wp.ScopedDevice(self._wp_device):
             self._mjw.forward(self._m, self._d)
+        self._sync_site_frames()
 
     def reset_to(self, env_ids, qpos, qvel, ctrl) -> None:
         """Fresh worlds (time 0, no warm start) at the given joint state and controls."""
@@ -201,6 +221,7 @@ class WarpBackend:
             self._put_states(INTEGRATION, worlds, mask)
             self._mjw.forward(self._m, self._d)
             self._put_states(INTEGRATION, worlds, mask)  # forward may touch the warm start
+        self._sync_site_frames()
 
     def world_data(self, env_id: int) -> mujoco.MjData:
         """One world copied to a host `MjData` (rendering, debugging)."""
