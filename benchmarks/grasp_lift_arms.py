@@ -19,11 +19,6 @@ import math
 import torch
 
 
-def _axis_pairs(cos: torch.Tensor) -> torch.Tensor:
-    """Finger-axis cosines either way round (the gripper is symmetric), approach-axis cosines as they are."""
-    return torch.stack([cos[..., 0].abs(), cos[..., 1]], -1)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("checkpoint")
@@ -43,7 +38,7 @@ def main() -> None:
     env = make_train_env(cfg, num_envs=args.envs, seed=args.seed)
     actor = lp.actor(env)
     env.reset()
-    home = torch.rad2deg(torch.acos(_axis_pairs(rewards._axis_cosines(env.task.state())).clamp(-1, 1)))
+    home = torch.rad2deg(rewards._axis_angles(env.task.state()))  # (N, 2 arms, (finger, approach))
     print("at the home pose (median over envs), degrees off the grasp frame (finger, approach axis):",
           {arm: [round(x, 1) for x in home[:, k].median(0).values.tolist()] for k, arm in enumerate(("spoon", "cup"))})
     n = args.envs
@@ -67,8 +62,7 @@ def main() -> None:
         ended["spoon low"] += int((failed & (low[:, 0] < -0.01)).sum())
         ended["cup low"] += int((failed & (low[:, 1] < -0.01)).sum())
         st = env.task.state()  # after the auto-reset: rows of `done` are new episodes
-        cos = rewards._axis_cosines(st)  # (N, 2 arms, (finger, approach))
-        deg = torch.rad2deg(torch.acos(_axis_pairs(cos).clamp(-1, 1)))
+        deg = torch.rad2deg(rewards._axis_angles(st))
         d = st.grip_distance
         nearer = (d < closest) & ~done[:, None]
         closest = torch.where(nearer, d, closest)

@@ -48,13 +48,14 @@ def _default_run_dir(cfg) -> Path:
     return Path("runs") / "train" / f"{cfg.task.split('/')[-1]}-{cfg.preset}{wait}-s{cfg.run.seed}"
 
 
-def _with_expert_bank(cfg, run_dir: Path, episodes: int, log):
+def _with_expert_bank(cfg, run_dir: Path, episodes: int | None, log):
     """`cfg` with env.state_bank = a bank built by the scripted expert under run_dir: end states of
     the previous stage for insert/stir; for grasp_lift, states along its own expert episodes, from
     which env.state_bank_fraction (< 1) of the episodes start."""
     from mixline.control.expert import build_bank, build_trajectory_bank
     from mixline.train.config import TrainConfig
     bank = run_dir / "start_bank.npz"
+    episodes = episodes or (TRAJECTORY_BANK_EPISODES if cfg.task == "coffee/grasp_lift" else 512)
     seed, envs = cfg.run.seed + 1000, min(64, episodes)
     if cfg.task in STAGE_CHAIN:
         log(f"building the start bank with the scripted expert -> {bank}")
@@ -117,8 +118,7 @@ def run(args) -> int:
         # episodes from states along expert episodes, built here unless a bank is given
         along = cfg.task == "coffee/grasp_lift" and cfg.env.get("state_bank_fraction", 1.0) < 1
         if (args.bank_from == "expert" or along) and not cfg.env.get("state_bank"):
-            episodes = args.bank_episodes or (TRAJECTORY_BANK_EPISODES if cfg.task == "coffee/grasp_lift" else 512)
-            cfg = _with_expert_bank(cfg, run_dir, episodes, log)
+            cfg = _with_expert_bank(cfg, run_dir, args.bank_episodes, log)
 
     runner = OnPolicyRunner(cfg, run_dir, log=log)
     if ckpt is not None:

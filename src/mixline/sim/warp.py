@@ -52,7 +52,6 @@ def buffer_sizes(model: mujoco.MjModel, contacts_per_world: int | None = None) -
     return ncon, ncon * per_contact + 6 * model.neq + limited
 
 
-
 def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
     """(..., 4) unit quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices (MuJoCo's mju_quat2Mat)."""
     w, x, y, z = q.unbind(-1)
@@ -61,6 +60,7 @@ def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
         2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x),
         2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z,
     ], -1).unflatten(-1, (3, 3))
+
 
 class WarpBackend:
     """N MuJoCo Warp worlds of one model on one Warp device ("cuda:K" or "cpu")."""
