@@ -40,6 +40,29 @@ def test_trajectory_bank_holds_states_along_successful_expert_episodes(trajector
     env.close(), home.close()
 
 
+def test_near_every_keeps_the_final_approach_denser(tmp_path):
+    from mixline.control.expert import NEAR_GRASP
+
+    def approach_share(near_every):
+        path = tmp_path / f"b{near_every}.npz"
+        build_trajectory_bank("grasp_lift", path, episodes=2, num_envs=2, seed=5, every=8, near_every=near_every,
+                              gripper="auto")
+        bank = StateBank.load(path)
+        env = mixline.make_env("coffee/grasp_lift", num_envs=len(bank), seed=0, gripper="auto")
+        env.set_physics_state(range(len(bank)), bank.states)
+        st = env.task.state()
+        near = ((st.grip_distance < NEAR_GRASP) & ~st.held).any(1)
+        env.close()
+        return len(bank), int(near.sum())
+
+    (n8, near8), (n1, near1) = approach_share(None), approach_share(1)
+    # every approach step kept: about 8x the approach states, the others as before
+    assert near1 >= 6 * max(near8, 1), (near8, near1)
+    assert n1 - near1 == pytest.approx(n8 - near8, abs=2)
+    with pytest.raises(ValueError, match="near_every"):
+        build_trajectory_bank("grasp_lift", tmp_path / "x.npz", episodes=1, num_envs=1, seed=5, near_every=0)
+
+
 def test_fraction_mixes_bank_and_home_starts_and_flags_them(trajectory_bank):
     path, _ = trajectory_bank
     bank = StateBank.load(path)

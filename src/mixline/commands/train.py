@@ -10,6 +10,7 @@ from mixline.config import ConfigError
 
 STAGE_CHAIN = {"coffee/insert": "grasp_lift", "coffee/stir": "insert"}
 TRAJECTORY_BANK_EPISODES = 128  # grasp_lift: ~47 states each (every 4th step of ~190)
+TRAJECTORY_BANK_NEAR_EVERY = None  # grasp_lift: the final approach as often as the rest
 
 
 def add_parser(subparsers) -> None:
@@ -36,6 +37,9 @@ def add_parser(subparsers) -> None:
                         "(built without this flag too when the fraction is below 1)")
     p.add_argument("--bank-episodes", type=int, default=None,
                    help=f"expert episodes for the bank (default: 512; grasp_lift: {TRAJECTORY_BANK_EPISODES})")
+    p.add_argument("--bank-near-every", type=int, default=TRAJECTORY_BANK_NEAR_EVERY,
+                   help="grasp_lift: keep every N-th state of the expert's final approach (an arm within 6 cm "
+                        "of its grasp site, not yet holding) in the bank; the other states every 4th")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -48,7 +52,7 @@ def _default_run_dir(cfg) -> Path:
     return Path("runs") / "train" / f"{cfg.task.split('/')[-1]}-{cfg.preset}{wait}-s{cfg.run.seed}"
 
 
-def _with_expert_bank(cfg, run_dir: Path, episodes: int | None, log):
+def _with_expert_bank(cfg, run_dir: Path, episodes: int | None, log, near_every: int | None = None):
     """`cfg` with env.state_bank = a bank built by the scripted expert under run_dir: end states of
     the previous stage for insert/stir; for grasp_lift, states along its own expert episodes, from
     which env.state_bank_fraction (< 1) of the episodes start."""
@@ -65,7 +69,8 @@ def _with_expert_bank(cfg, run_dir: Path, episodes: int | None, log):
             raise ConfigError("--bank-from expert on coffee/grasp_lift starts some episodes from states along "
                               "expert episodes: set env.state_bank_fraction below 1 (the share of them)")
         log(f"building a bank of states along expert episodes -> {bank}")
-        build_trajectory_bank("grasp_lift", bank, episodes, envs, seed, log=log, gripper=cfg.env.get("gripper", "auto"))
+        build_trajectory_bank("grasp_lift", bank, episodes, envs, seed, near_every=near_every, log=log,
+                              gripper=cfg.env.get("gripper", "auto"))
     else:
         raise ConfigError(f"--bank-from expert is for coffee/grasp_lift, insert and stir, not {cfg.task}")
     d = cfg.to_dict()
@@ -118,7 +123,7 @@ def run(args) -> int:
         # episodes from states along expert episodes, built here unless a bank is given
         along = cfg.task == "coffee/grasp_lift" and cfg.env.get("state_bank_fraction", 1.0) < 1
         if (args.bank_from == "expert" or along) and not cfg.env.get("state_bank"):
-            cfg = _with_expert_bank(cfg, run_dir, args.bank_episodes, log)
+            cfg = _with_expert_bank(cfg, run_dir, args.bank_episodes, log, args.bank_near_every)
 
     runner = OnPolicyRunner(cfg, run_dir, log=log)
     if ckpt is not None:

@@ -424,6 +424,7 @@ class CoffeeExpert:
 
 
 PREVIOUS_STAGE = {"insert": "grasp_lift", "stir": "insert"}
+NEAR_GRASP = 0.06  # m, TCP to grasp site: the final approach (the reference's distance kernel doubles inside it)
 
 
 def build_bank(stage: str, path, episodes: int, num_envs: int, seed: int, log=None,
@@ -454,17 +455,21 @@ def build_bank(stage: str, path, episodes: int, num_envs: int, seed: int, log=No
 
 
 def build_trajectory_bank(stage: str, path, episodes: int, num_envs: int, seed: int, every: int = 4,
-                          log=None, cfg: ExpertConfig = ExpertConfig(), **env_kw) -> dict:
+                          near_every: int | None = None, log=None, cfg: ExpertConfig = ExpertConfig(),
+                          **env_kw) -> dict:
     """A state bank of states *along* successful expert episodes of `stage` (every `every`-th
     control step after the first), to start some training episodes of that same stage from
     (`env.state_bank_fraction`): PPO then meets the states near a grasp early instead of having to
-    find them from the home pose. Returns the run's summary."""
+    find them from the home pose. `near_every` (< every) keeps the final approach denser: the steps
+    where an arm's TCP is within NEAR_GRASP of its grasp site and its object not yet held (the
+    expert passes them quickly and then holds for most of the episode, so every 4th step gives
+    them ~2% of the bank). Returns the run's summary."""
     import numpy as np
 
     from mixline.data.state_bank import StateBank, model_signature
     from mixline.envs.registry import make_env
-    if every < 1:
-        raise ValueError(f"every must be >= 1, got {every}")
+    if every < 1 or (near_every is not None and near_every < 1):
+        raise ValueError(f"every and near_every must be >= 1, got {every} and {near_every}")
     env = make_env(f"coffee/{stage}", num_envs=num_envs, seed=seed, terminate_on_success=True, **env_kw)
     n, all_ids = env.num_envs, torch.arange(env.num_envs)
     episode = torch.zeros(n, dtype=torch.long)  # per env: the index of its running episode
@@ -479,15 +484,21 @@ def build_trajectory_bank(stage: str, path, episodes: int, num_envs: int, seed: 
                 if ok:
                     succeeded.add((i, int(episode[i])))
             episode[ep["env_ids"].cpu()] += 1
-        if step > 0 and step % every == 0:
-            mid = env.episode_step.cpu() > 0  # a world reset this step is at its home pose
-            snaps.append((episode.clone(), mid, env.backend.get_state(all_ids), env.task.targets.cpu().numpy().copy()))
+        if step == 0:
+            return
+        keep = torch.full((n,), step % every == 0)
+        if near_every is not None and step % near_every == 0:
+            st = env.task.state()
+            keep |= ((st.grip_distance < NEAR_GRASP) & ~st.held).any(1).cpu()
+        keep &= env.episode_step.cpu() > 0  # a world reset this step is at its home pose
+        if bool(keep.any()):
+            snaps.append((episode.clone(), keep, env.backend.get_state(all_ids), env.task.targets.cpu().numpy().copy()))
 
     try:
         run = run_episodes(env, CoffeeExpert(env, cfg), episodes, on_step=on_step)
         keep_s, keep_t = [], []
-        for ep_idx, mid, states, targets in snaps:
-            rows = [i for i in range(n) if mid[i] and (i, int(ep_idx[i])) in succeeded]
+        for ep_idx, keep, states, targets in snaps:
+            rows = [i for i in range(n) if keep[i] and (i, int(ep_idx[i])) in succeeded]
             keep_s.append(states[rows])
             keep_t.append(targets[rows])
         states, targets = np.concatenate(keep_s), np.concatenate(keep_t)
@@ -495,7 +506,8 @@ def build_trajectory_bank(stage: str, path, episodes: int, num_envs: int, seed: 
             from mixline.config import ConfigError
             raise ConfigError(f"no successful expert coffee/{stage} episodes to take start states from")
         StateBank(states, targets, model_signature(env.mj_model),
-                  {"source": f"mixline expert coffee/{stage}, states along successful episodes every {every} steps",
+                  {"source": f"mixline expert coffee/{stage}, states along successful episodes every {every} steps"
+                             + (f", every {near_every} within {NEAR_GRASP} m of a grasp" if near_every else ""),
                    "seed": seed, "episodes": run.episodes}).save(path)
         if log:
             log(f"trajectory bank {stage}: {len(states)} states from {sum(run.success)}/{run.episodes} "
