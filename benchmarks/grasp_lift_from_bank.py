@@ -8,7 +8,8 @@ Every episode starts from a state of the run's start bank (the states along expe
 the wait rule as trained). Each start is put in a bin by where each arm is at that moment (its
 TCP's distance to its grasp site; holding; lifted), and per arm and bin the script prints how many
 episodes started there and in how many that arm reached its sub-goal (object lifted and held),
-with the task's success and the episodes that ended in a failure.
+with the task's success and the episodes that ended in a failure. First it prints the bank's own
+make-up by the same bins.
 """
 from __future__ import annotations
 
@@ -28,6 +29,20 @@ def start_bins(st, lift_height: float) -> torch.Tensor:
     return torch.where(st.held & (st.obj_height >= lift_height), 4, b)
 
 
+def print_composition(cfg) -> None:
+    """The bank's own states, per arm and bin."""
+    from mixline.data.state_bank import StateBank
+    from mixline.train.runner import make_train_env
+    bank = StateBank.load(cfg.env["state_bank"])
+    probe = make_train_env(cfg, num_envs=len(bank), seed=0)
+    probe.set_physics_state(range(len(bank)), bank.states)
+    bins = start_bins(probe.task.state(), probe.task.cfg.lift_height)
+    probe.close()
+    print(f"bank: {len(bank)} states ({bank.info.get('source', '?')}); by bin: " + "; ".join(
+        f"{name} arm " + ", ".join(f"{BINS[k]} {int((bins[:, arm] == k).sum())}" for k in range(len(BINS)))
+        for arm, name in enumerate(("spoon", "cup"))))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("checkpoint")
@@ -43,6 +58,7 @@ def main() -> None:
     if not lp.cfg.env.get("state_bank"):
         raise SystemExit(f"{args.checkpoint}: its run has no start bank (env.state_bank)")
     cfg = dataclasses.replace(lp.cfg, env={**lp.cfg.env, "state_bank_fraction": 1.0})
+    print_composition(cfg)
     env = make_train_env(cfg, num_envs=args.envs, seed=args.seed)
     actor = lp.actor(env)
     lift = env.task.cfg.lift_height

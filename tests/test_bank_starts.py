@@ -122,3 +122,15 @@ def test_training_success_counts_home_starts_only(success_bank, tmp_path, capsys
 def test_train_bank_from_expert_on_grasp_lift_needs_a_fraction(tmp_path, capsys):
     assert main(["train", "--preset", "smoke", "--bank-from", "expert", "--run-dir", str(tmp_path / "x")]) == 2
     assert "state_bank_fraction" in capsys.readouterr().err
+
+
+def test_train_builds_its_bank_with_the_final_approach_dense(tmp_path, capsys):
+    # the default of `mixline train` (what the cpu preset trains with); --bank-near-every 0 turns it off
+    for flag, dense in ((None, True), ("0", False)):
+        run = tmp_path / f"run-{flag}"
+        extra = ["--bank-near-every", flag] if flag else []
+        assert main(["train", "--preset", "smoke", "--quiet", "--run-dir", str(run), "--bank-episodes", "2",
+                     "--set", "env.state_bank_fraction=0.5", "--set", "run.max_iterations=1", *extra]) == 0
+        source = StateBank.load(run / "start_bank.npz").info["source"]
+        assert ("every 1 within" in source) is dense, source
+    capsys.readouterr()

@@ -10,7 +10,10 @@ from mixline.config import ConfigError
 
 STAGE_CHAIN = {"coffee/insert": "grasp_lift", "coffee/stir": "insert"}
 TRAJECTORY_BANK_EPISODES = 128  # grasp_lift: ~47 states each (every 4th step of ~190)
-TRAJECTORY_BANK_NEAR_EVERY = None  # grasp_lift: the final approach as often as the rest
+# grasp_lift: every state of the expert's final approach (an arm within 6 cm, not yet holding), the
+# rest every 4th. With the approach as sparse as the rest (~2% of the starts within 2 cm), the cup
+# arm of 3 of 6 such runs never learned to close in from 2-6 cm (docs/RESULTS.md)
+TRAJECTORY_BANK_NEAR_EVERY = 1
 
 
 def add_parser(subparsers) -> None:
@@ -39,7 +42,7 @@ def add_parser(subparsers) -> None:
                    help=f"expert episodes for the bank (default: 512; grasp_lift: {TRAJECTORY_BANK_EPISODES})")
     p.add_argument("--bank-near-every", type=int, default=TRAJECTORY_BANK_NEAR_EVERY,
                    help="grasp_lift: keep every N-th state of the expert's final approach (an arm within 6 cm "
-                        "of its grasp site, not yet holding) in the bank; the other states every 4th")
+                        "of its grasp site, not yet holding) in the bank, the other states every 4th; 0: every 4th too")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -123,7 +126,7 @@ def run(args) -> int:
         # episodes from states along expert episodes, built here unless a bank is given
         along = cfg.task == "coffee/grasp_lift" and cfg.env.get("state_bank_fraction", 1.0) < 1
         if (args.bank_from == "expert" or along) and not cfg.env.get("state_bank"):
-            cfg = _with_expert_bank(cfg, run_dir, args.bank_episodes, log, args.bank_near_every)
+            cfg = _with_expert_bank(cfg, run_dir, args.bank_episodes, log, args.bank_near_every or None)
 
     runner = OnPolicyRunner(cfg, run_dir, log=log)
     if ckpt is not None:
