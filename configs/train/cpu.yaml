@@ -14,7 +14,7 @@ tasks:
     # every state of the final approach, every 4th of the rest): from the home pose alone the cup
     # arm learned no lift in any of 8 runs of 2.2-2.6M steps since 2026-12-16 (it settles 5-6 cm
     # beside the cup). With the bank stage 1 was solved in 1 of 3 seeds, with the dense approach
-    # again 1 of 3, but the cup arm closed in in all 3 (docs/RESULTS.md). Success rates and the
+    # in 2 of 3 (within 3.4M steps; docs/RESULTS.md). Success rates and the
     # stop rule count home starts only.
     ppo: {credit: per_arm}
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true, state_bank_fraction: 0.5}
