@@ -41,7 +41,7 @@ def test_trajectory_bank_holds_states_along_successful_expert_episodes(trajector
 
 
 def test_near_every_keeps_the_final_approach_denser(tmp_path):
-    from mixline.control.expert import NEAR_GRASP
+    from mixline.control.expert import in_final_approach
 
     def approach_share(near_every):
         path = tmp_path / f"b{near_every}.npz"
@@ -51,7 +51,7 @@ def test_near_every_keeps_the_final_approach_denser(tmp_path):
         env = mixline.make_env("coffee/grasp_lift", num_envs=len(bank), seed=0, gripper="auto")
         env.set_physics_state(range(len(bank)), bank.states)
         st = env.task.state()
-        near = ((st.grip_distance < NEAR_GRASP) & ~st.held).any(1)
+        near = in_final_approach(st).any(1)
         env.close()
         return len(bank), int(near.sum())
 

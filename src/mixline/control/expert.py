@@ -427,6 +427,11 @@ PREVIOUS_STAGE = {"insert": "grasp_lift", "stir": "insert"}
 NEAR_GRASP = 0.06  # m, TCP to grasp site: the final approach (the reference's distance kernel doubles inside it)
 
 
+def in_final_approach(st) -> torch.Tensor:
+    """(N, 2 arms): the arm's TCP within NEAR_GRASP of its grasp site, its object not yet held."""
+    return (st.grip_distance < NEAR_GRASP) & ~st.held
+
+
 def build_bank(stage: str, path, episodes: int, num_envs: int, seed: int, log=None,
                cfg: ExpertConfig = ExpertConfig(), **env_kw) -> dict:
     """A state bank of successful end states of `stage` (grasp_lift or insert; insert starts from a
@@ -462,8 +467,8 @@ def build_trajectory_bank(stage: str, path, episodes: int, num_envs: int, seed: 
     (`env.state_bank_fraction`): PPO then meets the states near a grasp early instead of having to
     find them from the home pose. `near_every` (< every) keeps the final approach denser: the steps
     where an arm's TCP is within NEAR_GRASP of its grasp site and its object not yet held (the
-    expert passes them quickly and then holds for most of the episode, so every 4th step gives
-    them ~2% of the bank). Returns the run's summary."""
+    expert passes them quickly and then holds for most of the episode: with every 4th step, 1.3% of
+    the bank had the cup arm within 2 cm and not yet holding). Returns the run's summary."""
     import numpy as np
 
     from mixline.data.state_bank import StateBank, model_signature
@@ -488,8 +493,7 @@ def build_trajectory_bank(stage: str, path, episodes: int, num_envs: int, seed: 
             return
         keep = torch.full((n,), step % every == 0)
         if near_every is not None and step % near_every == 0:
-            st = env.task.state()
-            keep |= ((st.grip_distance < NEAR_GRASP) & ~st.held).any(1).cpu()
+            keep |= in_final_approach(env.task.state()).any(1).cpu()
         keep &= env.episode_step.cpu() > 0  # a world reset this step is at its home pose
         if bool(keep.any()):
             snaps.append((episode.clone(), keep, env.backend.get_state(all_ids), env.task.targets.cpu().numpy().copy()))
