@@ -149,3 +149,42 @@ def test_an_unfinished_run_resumes_with_the_new_budget(tmp_path, capsys):
     assert main(base + ["--task-set", "ant:run.max_iterations=4"]) == 0
     assert json.loads((run / "done.json").read_text())["iterations"] == 4
     assert [json.loads(r)["iteration"] for r in (run / "history.jsonl").read_text().splitlines()] == [1, 2, 3, 4]
+
+
+def test_eval_episodes_evaluates_each_finished_run_once_and_adds_eval_rows(tmp_path, capsys):
+    import json
+    base = ["ablation", "--tasks", "ant", "--algos", "ppo", "--seeds", "1", "--preset", "smoke", "--out", str(tmp_path),
+            "--set", "run.num_envs=2", "--set", "run.max_iterations=2", "--set", "ppo.horizon=4"]
+    assert main(base) == 0
+    run = tmp_path / "locomotion_ant" / "ppo" / "s0"
+    assert not (run / "eval.json").exists() and "eval return" not in capsys.readouterr().out
+    assert main(base + ["--report-only", "--eval-episodes", "2", "--eval-seed", "7"]) == 0  # finished: evaluated now
+    ev = json.loads((run / "eval.json").read_text())
+    assert ev["episodes"] == 2 and ev["seed"] == 7 and ev["trained_iterations"] == 2
+    out, err = capsys.readouterr()
+    assert f"| locomotion/ant | ppo | 1 | eval return {ev['mean_return']:.3g} ± 0 " in out and "evaluating" in err
+    assert main(base + ["--eval-episodes", "2"]) == 0
+    assert "evaluating" not in capsys.readouterr().err  # evaluated once, kept
+    assert main(base + ["--eval-episodes", "-1"]) == 2
+    assert "--eval-episodes must be >= 0" in capsys.readouterr().err
+
+
+def test_eval_rows_only_where_every_run_of_the_task_was_evaluated(tmp_path):
+    import json
+
+    from mixline.report.ablation import table
+    runs = {}
+    for algo, rates in (("ppo", (0.25, 0.5)), ("ppo_cql", (0.75, 1.0))):
+        runs[algo] = []
+        for s, rate in enumerate(rates):
+            d = tmp_path / algo / f"s{s}"
+            d.mkdir(parents=True)
+            rows = [{"env_steps": 100, "rollout/return": 1.0, "rollout/success_rolling": 0.0}]
+            (d / "history.jsonl").write_text(json.dumps(rows[0]))
+            (d / "eval.json").write_text(json.dumps({"success_rate": rate, "mean_return": 3.0}))
+            runs[algo].append(d)
+    md = table({"coffee/insert": runs}, {})
+    assert "| coffee/insert | ppo_cql | 2 | eval success 0.875 ± 0.177 " in md and "| 0.75, 1 | 100 |" in md
+    assert "| coffee/insert | eval success | ppo_cql − ppo | 0.5 | t = 2.83, 2.0 d.o.f." in md
+    (runs["ppo"][1] / "eval.json").unlink()
+    assert "eval success" not in table({"coffee/insert": runs}, {})

@@ -18,7 +18,8 @@ def add_parser(subparsers) -> None:
                     "another (a finished run is kept and skipped, an interrupted one resumed, with any new budget: "
                     "run.max_iterations/max_minutes/stop_success), then draws one "
                     "panel per task (mean and 95%% t-band over seeds) and a table of final returns / success "
-                    "(mean over the last 10%% of iterations, 95%% t-interval over seeds).",
+                    "(mean over the last 10%% of iterations, 95%% t-interval over seeds; with --eval-episodes also "
+                    "the final policies' evaluated success or return).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--tasks", default="ant,humanoid,coffee/grasp_lift", help="comma-separated (ant, humanoid aliases)")
     p.add_argument("--algos", default="ppo,ppo_cql")
@@ -31,8 +32,14 @@ def add_parser(subparsers) -> None:
     p.add_argument("--dataset", dest="datasets", action="append", default=[], metavar="TASK=PATH",
                    help="D of TASK's ppo_cql runs: a `mixline collect` folder (ppo.cql_dataset); "
                         "default: the agent's own earlier rollouts")
+    p.add_argument("--eval-episodes", type=int, default=0,
+                   help="evaluate each finished run's final policy (`mixline eval`, deterministic, the task's own "
+                        "starts) over this many episodes into its eval.json; the table adds eval success (coffee) "
+                        "or eval return rows; 0: no evaluation")
+    p.add_argument("--eval-seed", type=int, default=1000, help="env seed of those evaluations")
     p.add_argument("--report-only", action="store_true",
-                   help="train nothing: curves and table of the finished runs (cells without one are left out)")
+                   help="train nothing: curves and table of the finished runs (cells without one are left out; "
+                        "--eval-episodes still evaluates finished runs that have no eval.json)")
     p.add_argument("--out", default="runs/ablation")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
@@ -43,7 +50,7 @@ def run(args) -> int:
     from mixline.data.atomic import atomic_write_text
     from mixline.envs.registry import REGISTRY
     from mixline.pipeline import _cli
-    from mixline.report.ablation import plot, table
+    from mixline.report.ablation import EVAL_FILE, plot, table
 
     tasks = [ALIASES.get(t.strip(), t.strip()) for t in args.tasks.split(",") if t.strip()]
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
@@ -51,6 +58,8 @@ def run(args) -> int:
     if bad or not tasks or not algos or args.seeds < 1:
         raise ConfigError(f"ablation: unknown task(s)/algo(s) {bad} or --seeds < 1 (tasks: {sorted(REGISTRY)}, "
                           "algos: ppo, ppo_cql)")
+    if args.eval_episodes < 0:
+        raise ConfigError(f"ablation: --eval-episodes must be >= 0, got {args.eval_episodes}")
     overrides = run_overrides(args.sets, args.task_sets, args.datasets, tasks, algos)
     out = Path(args.out)
     runs: dict = {t: {a: [] for a in algos} for t in tasks}
@@ -79,6 +88,12 @@ def run(args) -> int:
                               file=sys.stderr, flush=True)
                         return 130
                     atomic_write_text(done, json.dumps(result))
+                if args.eval_episodes and not (d / EVAL_FILE).is_file():
+                    if not args.quiet:
+                        print(f"[ablation] evaluating {d}", file=sys.stderr, flush=True)
+                    result = _cli(["eval", str(d), "--episodes", str(args.eval_episodes), "--num-envs",
+                                   str(min(64, args.eval_episodes)), "--seed", str(args.eval_seed), "--json", "--quiet"])
+                    atomic_write_text(d / EVAL_FILE, json.dumps(result))
                 wall[str(d)] = json.loads(done.read_text())["wall_clock_s"]
                 runs[t][a].append(d)
     # --report-only: cells without a finished run are left out

@@ -3,6 +3,7 @@ seeds (one panel per task), a table of final returns and success with 95% interv
 algo's difference from the first one with Welch's t-test."""
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from mixline.report.curves import read_history, save_figure, smooth
 # two-sided 95% Student-t quantiles by degrees of freedom (few seeds: the normal 1.96 is too narrow)
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
 FINAL_FRACTION = 0.1  # "final" = mean over the last 10% of a run's iterations
+EVAL_FILE = "eval.json"  # in a run folder: `mixline eval --json` of its final policy
 
 
 def mean_ci(xs) -> tuple[float, float, float]:
@@ -31,6 +33,11 @@ def series(run_dir, key: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def final_value(run_dir, key: str) -> float:
+    """The mean over the last 10% of iterations of history key `key`; "eval/X": X of the run's
+    eval.json (its final policy evaluated by `mixline ablation --eval-episodes`), NaN without one."""
+    if key.startswith("eval/"):
+        path = Path(run_dir) / EVAL_FILE
+        return float(json.loads(path.read_text())[key[5:]]) if path.is_file() else float("nan")
     _, y = series(run_dir, key)
     if len(y) == 0:
         return float("nan")
@@ -38,14 +45,21 @@ def final_value(run_dir, key: str) -> float:
     return float(y[-k:].mean())
 
 
-def metrics_of(task: str) -> list[tuple[str, str]]:
+def metrics_of(task: str, evaluated: bool = False) -> list[tuple[str, str]]:
     """[(history key, label)]: return for locomotion; for the coffee stages rolling task success,
     each arm's sub-goal rate (stage 1: its object lifted; what a short budget reaches first) and
-    the shaped return."""
+    the shaped return. `evaluated`: also the final policy's evaluated success (coffee) or return."""
+    ev = [("eval/success_rate" if task.startswith("coffee/") else "eval/mean_return",
+           "eval success" if task.startswith("coffee/") else "eval return")] if evaluated else []
     if not task.startswith("coffee/"):
-        return [("rollout/return", "return")]
+        return [("rollout/return", "return"), *ev]
     arms = [(f"rollout/subgoal_{a}", f"{a} sub-goal") for a in ("spoon_arm", "cup_arm")] if task == "coffee/grasp_lift" else []
-    return [("rollout/success_rolling", "success"), *arms, ("rollout/return", "return")]
+    return [("rollout/success_rolling", "success"), *arms, ("rollout/return", "return"), *ev]
+
+
+def _evaluated(algos: dict) -> bool:
+    """Eval rows for a task only where every run of it has its eval.json."""
+    return all((Path(d) / EVAL_FILE).is_file() for dirs in algos.values() for d in dirs)
 
 
 def plot(runs: dict, out) -> Path:
@@ -94,22 +108,23 @@ def table(runs: dict, wall: dict) -> str:
     lines = ["| task | algo | seeds | final (mean ± std over seeds, 95% CI) | per seed | env steps | wall-clock per run (min) |",
              "|---|---|---|---|---|---|---|"]
     # {(task, algo, history key): each seed's final value}, read once for both tables
+    metrics = {task: metrics_of(task, _evaluated(algos)) for task, algos in runs.items()}
     finals_of = {(task, algo, key): [final_value(d, key) for d in dirs]
-                 for task, algos in runs.items() for algo, dirs in algos.items() for key, _ in metrics_of(task)}
+                 for task, algos in runs.items() for algo, dirs in algos.items() for key, _ in metrics[task]}
     for task, algos in runs.items():
-        for (key, label), (algo, dirs) in ((metric, a) for metric in metrics_of(task) for a in algos.items()):
+        for (key, label), (algo, dirs) in ((metric, a) for metric in metrics[task] for a in algos.items()):
             finals = finals_of[task, algo, key]
             m, lo, hi = mean_ci(finals)
-            steps = [series(d, key)[0][-1] if len(series(d, key)[0]) else 0 for d in dirs]
+            steps = [(read_history(d) or [{"env_steps": 0}])[-1]["env_steps"] for d in dirs]
             minutes = [wall.get(str(d), float("nan")) / 60 for d in dirs]
             sd = float(np.std(finals, ddof=1)) if len(finals) > 1 else 0.0
             lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {_fmt(m)} ± {_fmt(sd)} ({_fmt(lo)} to {_fmt(hi)}) | "
                          f"{', '.join(_fmt(x) for x in finals)} | {int(np.mean(steps))} | "
                          f"{np.mean(minutes):.1f} |")
-    return "\n".join(lines + _differences(runs, finals_of) + _constraint(runs))
+    return "\n".join(lines + _differences(runs, metrics, finals_of) + _constraint(runs))
 
 
-def _differences(runs: dict, finals_of: dict) -> list[str]:
+def _differences(runs: dict, metrics: dict, finals_of: dict) -> list[str]:
     """Each further algo against the first one of its task, per metric (both with >= 2 seeds)."""
     rows = []
     for task, algos in runs.items():
@@ -117,7 +132,7 @@ def _differences(runs: dict, finals_of: dict) -> list[str]:
         for algo, dirs in others:
             if len(base_dirs) < 2 or len(dirs) < 2:
                 continue
-            for key, label in metrics_of(task):
+            for key, label in metrics[task]:
                 a, b = finals_of[task, base, key], finals_of[task, algo, key]
                 t, df, p = welch(a, b)
                 test = "no spread in either arm" if math.isnan(t) else f"t = {t:.2f}, {df:.1f} d.o.f., p = {p:.2g}"
