@@ -49,9 +49,9 @@ def metrics_of(task: str, evaluated: bool = False) -> list[tuple[str, str]]:
     """[(history key, label)]: return for locomotion; for the coffee stages rolling task success,
     each arm's sub-goal rate (stage 1: its object lifted; what a short budget reaches first) and
     the shaped return. `evaluated`: also the final policy's evaluated success (coffee) or return."""
-    ev = [("eval/success_rate" if task.startswith("coffee/") else "eval/mean_return",
-           "eval success" if task.startswith("coffee/") else "eval return")] if evaluated else []
-    if not task.startswith("coffee/"):
+    coffee = task.startswith("coffee/")
+    ev = [("eval/success_rate", "eval success") if coffee else ("eval/mean_return", "eval return")] if evaluated else []
+    if not coffee:
         return [("rollout/return", "return"), *ev]
     arms = [(f"rollout/subgoal_{a}", f"{a} sub-goal") for a in ("spoon_arm", "cup_arm")] if task == "coffee/grasp_lift" else []
     return [("rollout/success_rolling", "success"), *arms, ("rollout/return", "return"), *ev]
@@ -111,11 +111,14 @@ def table(runs: dict, wall: dict) -> str:
     metrics = {task: metrics_of(task, _evaluated(algos)) for task, algos in runs.items()}
     finals_of = {(task, algo, key): [final_value(d, key) for d in dirs]
                  for task, algos in runs.items() for algo, dirs in algos.items() for key, _ in metrics[task]}
+    # each run's last logged env-step count, read once per run
+    steps_of = {d: (read_history(d) or [{"env_steps": 0}])[-1]["env_steps"]
+                for algos in runs.values() for dirs in algos.values() for d in dirs}
     for task, algos in runs.items():
         for (key, label), (algo, dirs) in ((metric, a) for metric in metrics[task] for a in algos.items()):
             finals = finals_of[task, algo, key]
             m, lo, hi = mean_ci(finals)
-            steps = [(read_history(d) or [{"env_steps": 0}])[-1]["env_steps"] for d in dirs]
+            steps = [steps_of[d] for d in dirs]
             minutes = [wall.get(str(d), float("nan")) / 60 for d in dirs]
             sd = float(np.std(finals, ddof=1)) if len(finals) > 1 else 0.0
             lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {_fmt(m)} ± {_fmt(sd)} ({_fmt(lo)} to {_fmt(hi)}) | "
