@@ -38,6 +38,7 @@ def test_train_writes_checkpoint_logs_and_policy(smoke_run, capsys):
     assert hist[0]["wait/phase_name"] == "spoon" and hist[-1]["wait/phase_name"] == "both"  # budget of 2
     (prov,) = json.loads((smoke_run / "provenance.json").read_text())
     assert prov["mixline"] and prov["torch"] and prov["mujoco"] and prov["argv"][0]
+    assert isinstance(prov["cpu_model"], str)
     assert prov["git_commit"] is None or re.fullmatch(r"[0-9a-f]{40}", prov["git_commit"])
 
 

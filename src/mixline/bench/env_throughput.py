@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from mixline.config import ConfigError
+from mixline.train.provenance import cpu_model
 from mixline.sim.cpu import FULL_PHYSICS, WorldPool
 
 # Bars from the issue: at 64 envs and 2 threads, env >= 0.8 x raw, and 2-thread env >= 1.7 x 1-thread.
@@ -177,20 +178,11 @@ def _warning_counts(datas) -> np.ndarray:
 
 
 def machine_info() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
     affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return {
         "platform": platform.platform(),
         "python": platform.python_version(),
-        "cpu_model": cpu,
+        "cpu_model": cpu_model(),
         "nproc": affinity,
         "cpu_count": os.cpu_count(),
         "mujoco": mujoco.__version__,

@@ -38,6 +38,18 @@ def _code_version() -> tuple[str | None, bool | None]:
 CODE_VERSION = _code_version()
 
 
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo on Linux; `platform.processor()` elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or ""
+
+
 def current() -> dict:
     """This process's code, libraries and machine (git fields are None outside a checkout)."""
     import mujoco
@@ -51,6 +63,7 @@ def current() -> dict:
         "torch": torch.__version__,
         "mujoco": mujoco.__version__,
         "host": platform.node(),
+        "cpu_model": cpu_model(),  # shared VMs move between hosts; torch's kernels depend on the CPU
         "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "argv": sys.argv,
     }
