@@ -37,7 +37,7 @@ def test_smoke_ablation_trains_every_cell_and_reports(tmp_path, monkeypatch, cap
 
 def test_overrides_reach_only_their_task_and_algo():
     from mixline.commands.ablation import run_overrides
-    tasks, algos = ["locomotion/ant", "coffee/grasp_lift"], ["ppo", "ppo_cql"]
+    tasks, algos = ["locomotion/ant", "coffee/grasp_lift"], {"ppo": "ppo", "ppo_cql": "ppo_cql"}
     o = run_overrides(["run.num_envs=2"], ["coffee/grasp_lift:run.max_iterations=9"],
                       ["coffee/grasp_lift=data/expert"], tasks, algos)
     assert o["locomotion/ant", "ppo"] == o["locomotion/ant", "ppo_cql"] == ["run.num_envs=2"]
@@ -53,7 +53,47 @@ def test_overrides_for_a_task_not_ablated_or_malformed_are_refused(task_sets, da
     from mixline.commands.ablation import run_overrides
     from mixline.config import ConfigError
     with pytest.raises(ConfigError, match="must be --(task-set|dataset)"):
-        run_overrides([], task_sets, datasets, ["locomotion/ant", "coffee/grasp_lift"], ["ppo", "ppo_cql"])
+        run_overrides([], task_sets, datasets, ["locomotion/ant", "coffee/grasp_lift"], {"ppo": "ppo"})
+
+
+def test_named_arms_get_their_own_overrides_and_the_dataset_of_their_algo():
+    from mixline.commands.ablation import parse_arms, run_overrides
+    arms = parse_arms("ppo, ppo_cql,placebo=ppo_cql")
+    assert arms == {"ppo": "ppo", "ppo_cql": "ppo_cql", "placebo": "ppo_cql"}
+    o = run_overrides(["run.num_envs=2"], [], ["coffee/grasp_lift=data/expert"], ["coffee/grasp_lift"], arms,
+                      ["placebo:ppo.cql_target=1e9"])
+    assert o["coffee/grasp_lift", "ppo"] == ["run.num_envs=2"]
+    assert o["coffee/grasp_lift", "ppo_cql"] == ["run.num_envs=2", "ppo.cql_dataset=data/expert"]
+    assert o["coffee/grasp_lift", "placebo"] == ["run.num_envs=2", "ppo.cql_dataset=data/expert",
+                                                 "ppo.cql_target=1e9"]
+
+
+@pytest.mark.parametrize("spec", ["ppo,sac", "a=ppo,a=ppo_cql", "ppo,ppo", "bad name=ppo", " , "])
+def test_malformed_or_repeated_arms_are_refused(spec):
+    from mixline.commands.ablation import parse_arms
+    from mixline.config import ConfigError
+    with pytest.raises(ConfigError, match="--algos"):
+        parse_arms(spec)
+
+
+@pytest.mark.parametrize("item", ["other:ppo.lr=1", "placebo", "placebo:ppo.lr"])
+def test_an_arm_set_for_an_unknown_arm_or_without_a_value_is_refused(item):
+    from mixline.commands.ablation import run_overrides
+    from mixline.config import ConfigError
+    with pytest.raises(ConfigError, match="must be --arm-set ARM:KEY=VALUE"):
+        run_overrides([], [], [], ["locomotion/ant"], {"placebo": "ppo_cql"}, [item])
+
+
+def test_a_named_arm_trains_its_algo_with_its_overrides_in_its_own_folder(tmp_path, capsys):
+    import json
+    args = ["ablation", "--tasks", "ant", "--algos", "ppo,placebo=ppo_cql", "--arm-set", "placebo:ppo.cql_target=1e9",
+            "--seeds", "1", "--preset", "smoke", "--out", str(tmp_path), "--set", "run.num_envs=2",
+            "--set", "run.max_iterations=2", "--set", "ppo.horizon=4"]
+    assert main(args) == 0
+    assert "| locomotion/ant | placebo | 1 | return " in capsys.readouterr().out
+    cfg = json.loads((tmp_path / "locomotion_ant" / "placebo" / "s0" / "config.json").read_text())["ppo"]
+    assert cfg["cql"] is True and cfg["cql_target"] == 1e9
+    assert json.loads((tmp_path / "locomotion_ant" / "ppo" / "s0" / "config.json").read_text())["ppo"]["cql"] is False
 
 
 def test_table_gives_the_final_tenth_mean_std_and_interval_over_seeds(tmp_path):
@@ -102,7 +142,7 @@ def test_welch_test_matches_the_hand_computed_statistic():
     assert welch([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])[2] == pytest.approx(1.0)
 
 
-def test_table_tests_each_arm_against_the_first_and_says_when_there_is_no_spread(tmp_path):
+def test_table_tests_every_pair_of_arms_and_says_when_there_is_no_spread(tmp_path):
     import json
 
     from mixline.report.ablation import table
@@ -120,6 +160,9 @@ def test_table_tests_each_arm_against_the_first_and_says_when_there_is_no_spread
     assert "| coffee/grasp_lift | return | ppo_cql − ppo | 30 | t = 3.67, 4.0 d.o.f., p = 0.021 |" in md
     assert "| coffee/grasp_lift | success | ppo_cql − ppo | 0 | no spread in either arm |" in md
     assert "Welch" not in table({"coffee/grasp_lift": {"ppo": runs["ppo"]}}, {})  # one arm: nothing to test
+    three = table({"coffee/grasp_lift": {**runs, "placebo": runs["ppo"]}}, {})  # every pair of arms
+    assert "| coffee/grasp_lift | return | placebo − ppo | 0 | t = 0.00, 4.0 d.o.f., p = 1 |" in three
+    assert "| coffee/grasp_lift | return | placebo − ppo_cql | -30 | t = -3.67, 4.0 d.o.f., p = 0.021 |" in three
 
 
 def test_table_reports_how_the_constraint_behaved_in_cql_runs(tmp_path):

@@ -1,8 +1,10 @@
-"""`mixline ablation`: PPO vs CQL+PPO over tasks and seeds, curves and a table."""
+"""`mixline ablation`: PPO vs CQL+PPO (and named variants of either) over tasks and seeds, curves
+and a table."""
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -22,15 +24,19 @@ def add_parser(subparsers) -> None:
                     "the final policies' evaluated success or return).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--tasks", default="ant,humanoid,coffee/grasp_lift", help="comma-separated (ant, humanoid aliases)")
-    p.add_argument("--algos", default="ppo,ppo_cql")
+    p.add_argument("--algos", default="ppo,ppo_cql",
+                   help="comma-separated arms, each ALGO (ppo, ppo_cql) or NAME=ALGO: a named variant with its own "
+                        "--arm-set overrides and run folders (e.g. placebo=ppo_cql)")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="extra training overrides for every run")
     p.add_argument("--task-set", dest="task_sets", action="append", default=[], metavar="TASK:KEY=VALUE",
                    help="a training override for the runs of one task (e.g. its budget)")
+    p.add_argument("--arm-set", dest="arm_sets", action="append", default=[], metavar="ARM:KEY=VALUE",
+                   help="a training override for the runs of one arm (e.g. placebo:ppo.cql_target=1e9)")
     p.add_argument("--dataset", dest="datasets", action="append", default=[], metavar="TASK=PATH",
-                   help="D of TASK's ppo_cql runs: a `mixline collect` folder (ppo.cql_dataset); "
+                   help="D of TASK's ppo_cql-arm runs: a `mixline collect` folder (ppo.cql_dataset); "
                         "default: the agent's own earlier rollouts")
     p.add_argument("--eval-episodes", type=int, default=0,
                    help="evaluate each finished run's final policy (`mixline eval`, deterministic, the task's own "
@@ -53,19 +59,18 @@ def run(args) -> int:
     from mixline.report.ablation import EVAL_FILE, plot, table
 
     tasks = [ALIASES.get(t.strip(), t.strip()) for t in args.tasks.split(",") if t.strip()]
-    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
-    bad = [t for t in tasks if t not in REGISTRY] + [a for a in algos if a not in ("ppo", "ppo_cql")]
-    if bad or not tasks or not algos or args.seeds < 1:
-        raise ConfigError(f"ablation: unknown task(s)/algo(s) {bad} or --seeds < 1 (tasks: {sorted(REGISTRY)}, "
-                          "algos: ppo, ppo_cql)")
+    bad = [t for t in tasks if t not in REGISTRY]
+    if bad or not tasks or args.seeds < 1:
+        raise ConfigError(f"ablation: unknown task(s) {bad} or --seeds < 1 (tasks: {sorted(REGISTRY)})")
+    arms = parse_arms(args.algos)  # {arm name: algo}; runs live under the arm's name
     if args.eval_episodes < 0:
         raise ConfigError(f"ablation: --eval-episodes must be >= 0, got {args.eval_episodes}")
-    overrides = run_overrides(args.sets, args.task_sets, args.datasets, tasks, algos)
+    overrides = run_overrides(args.sets, args.task_sets, args.datasets, tasks, arms, args.arm_sets)
     out = Path(args.out)
-    runs: dict = {t: {a: [] for a in algos} for t in tasks}
+    runs: dict = {t: {a: [] for a in arms} for t in tasks}
     wall: dict = {}
     for t in tasks:
-        for a in algos:
+        for a in arms:
             for s in range(args.seeds):
                 d = out / t.replace("/", "_") / a / f"s{s}"
                 done = d / "done.json"
@@ -80,7 +85,7 @@ def run(args) -> int:
                               for x in ("--set", kv)]
                     argv = (["train", "--run-dir", str(d), "--resume", "--quiet", *budget]
                             if (d / "checkpoints" / "latest.pt").exists() else
-                            ["train", "--task", t, "--preset", args.preset, "--algo", a, "--run-dir", str(d),
+                            ["train", "--task", t, "--preset", args.preset, "--algo", arms[a], "--run-dir", str(d),
                              "--quiet", "--set", f"run.seed={s}", *sets])
                     result = _cli(argv, interruptible=True)
                     if result.get("stop") == "interrupted":  # signalled: saved, resumable, not finished
@@ -97,8 +102,8 @@ def run(args) -> int:
                 wall[str(d)] = json.loads(done.read_text())["wall_clock_s"]
                 runs[t][a].append(d)
     # --report-only: cells without a finished run are left out
-    runs = {t: {a: dirs for a, dirs in algos.items() if dirs} for t, algos in runs.items()}
-    runs = {t: algos for t, algos in runs.items() if algos}
+    runs = {t: {a: dirs for a, dirs in cells.items() if dirs} for t, cells in runs.items()}
+    runs = {t: cells for t, cells in runs.items() if cells}
     if not runs:
         raise ConfigError(f"ablation --report-only: no finished run under {out}")
     png = plot(runs, out / "ablation.png")
@@ -108,17 +113,44 @@ def run(args) -> int:
     return 0
 
 
+ALGOS = ("ppo", "ppo_cql")
+
+
+def parse_arms(spec: str) -> dict[str, str]:
+    """{arm name: algo} from "ppo,ppo_cql,placebo=ppo_cql" (a bare ALGO is its own name)."""
+    arms: dict[str, str] = {}
+    for item in (x.strip() for x in spec.split(",") if x.strip()):
+        name, _, algo = item.rpartition("=")
+        name = name.strip() or algo.strip()
+        algo = algo.strip()
+        if algo not in ALGOS or name in arms or not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+            raise ConfigError(f"ablation: --algos item {item!r}: an arm is ALGO or NAME=ALGO with ALGO one of "
+                              f"{list(ALGOS)} and a unique NAME of letters, digits, '_', '.', '-'")
+        arms[name] = algo
+    if not arms:
+        raise ConfigError("ablation: --algos names no arm")
+    return arms
+
+
 def run_overrides(sets: list[str], task_sets: list[str], datasets: list[str], tasks: list[str],
-                  algos: list[str]) -> dict[tuple[str, str], list[str]]:
-    """{(task, algo): [KEY=VALUE, ...]}: `sets` for every run, "TASK:KEY=VALUE" for TASK's runs,
-    "TASK=PATH" as ppo.cql_dataset of TASK's ppo_cql runs."""
-    out = {(t, a): list(sets) for t in tasks for a in algos}
+                  arms: dict[str, str], arm_sets: list[str] = ()) -> dict[tuple[str, str], list[str]]:
+    """{(task, arm): [KEY=VALUE, ...]}: `sets` for every run, "TASK:KEY=VALUE" for TASK's runs,
+    "TASK=PATH" as ppo.cql_dataset of TASK's runs of ppo_cql arms, "ARM:KEY=VALUE" for ARM's runs
+    (applied last, so an arm's own setting wins)."""
+    out = {(t, a): list(sets) for t in tasks for a in arms}
     for t, kv in _per_task(task_sets, ":", tasks, "--task-set TASK:KEY=VALUE"):
-        for a in algos:
+        for a in arms:
             out[t, a].append(kv)
     for t, path in _per_task(datasets, "=", tasks, "--dataset TASK=PATH"):
-        if "ppo_cql" in algos:
-            out[t, "ppo_cql"].append(f"ppo.cql_dataset={path}")
+        for a, algo in arms.items():
+            if algo == "ppo_cql":
+                out[t, a].append(f"ppo.cql_dataset={path}")
+    for item in arm_sets:
+        arm, found, kv = item.partition(":")
+        if not found or "=" not in kv or arm.strip() not in arms:
+            raise ConfigError(f"ablation: {item!r} must be --arm-set ARM:KEY=VALUE with ARM one of {list(arms)}")
+        for t in tasks:
+            out[t, arm.strip()].append(kv)
     return out
 
 

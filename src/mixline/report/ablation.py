@@ -1,6 +1,6 @@
 """The PPO vs CQL+PPO ablation: runs per (task, algo, seed), learning curves with a 95% band over
-seeds (one panel per task), a table of final returns and success with 95% intervals, and each
-algo's difference from the first one with Welch's t-test."""
+seeds (one panel per task), a table of final returns and success with 95% intervals, and the
+difference of every pair of arms with Welch's t-test."""
 from __future__ import annotations
 
 import json
@@ -128,11 +128,11 @@ def table(runs: dict, wall: dict) -> str:
 
 
 def _differences(runs: dict, metrics: dict, finals_of: dict) -> list[str]:
-    """Each further algo against the first one of its task, per metric (both with >= 2 seeds)."""
+    """Each arm against every earlier one of its task, per metric (both with >= 2 seeds)."""
     rows = []
     for task, algos in runs.items():
-        (base, base_dirs), *others = algos.items()
-        for algo, dirs in others:
+        arms = list(algos.items())
+        for (base, base_dirs), (algo, dirs) in ((arms[i], arms[j]) for j in range(len(arms)) for i in range(j)):
             if len(base_dirs) < 2 or len(dirs) < 2:
                 continue
             for key, label in metrics[task]:
