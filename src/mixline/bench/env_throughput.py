@@ -30,8 +30,8 @@ import numpy as np
 import torch
 
 from mixline.config import ConfigError
-from mixline.train.provenance import cpu_model
 from mixline.sim.cpu import FULL_PHYSICS, WorldPool
+from mixline.train.provenance import cpu_model
 
 # Bars from the issue: at 64 envs and 2 threads, env >= 0.8 x raw, and 2-thread env >= 1.7 x 1-thread.
 RATIO_BAR = 0.8

@@ -11,6 +11,7 @@ from pathlib import Path
 from mixline.config import ConfigError
 
 ALIASES = {"ant": "locomotion/ant", "humanoid": "locomotion/humanoid"}
+ALGOS = ("ppo", "ppo_cql")
 
 
 def add_parser(subparsers) -> None:
@@ -113,9 +114,6 @@ def run(args) -> int:
     return 0
 
 
-ALGOS = ("ppo", "ppo_cql")
-
-
 def parse_arms(spec: str) -> dict[str, str]:
     """{arm name: algo} from "ppo,ppo_cql,placebo=ppo_cql" (a bare ALGO is its own name)."""
     arms: dict[str, str] = {}
@@ -133,7 +131,7 @@ def parse_arms(spec: str) -> dict[str, str]:
 
 
 def run_overrides(sets: list[str], task_sets: list[str], datasets: list[str], tasks: list[str],
-                  arms: dict[str, str], arm_sets: list[str] = ()) -> dict[tuple[str, str], list[str]]:
+                  arms: dict[str, str], arm_sets: list[str] | tuple[str, ...] = ()) -> dict[tuple[str, str], list[str]]:
     """{(task, arm): [KEY=VALUE, ...]}: `sets` for every run, "TASK:KEY=VALUE" for TASK's runs,
     "TASK=PATH" as ppo.cql_dataset of TASK's runs of ppo_cql arms, "ARM:KEY=VALUE" for ARM's runs
     (applied last, so an arm's own setting wins)."""
