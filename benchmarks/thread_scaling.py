@@ -28,24 +28,22 @@ import time
 
 import mujoco
 
-FULL_PHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+from mixline.bench.env_throughput import RawStepper
 
-
-def make_worlds(task: str, num_envs: int, count: int):
-    """(model, substeps, `count` MjData) at the first `count` states of a freshly reset env."""
+def make_worlds(task: str, num_envs: int, count: int, threads: int = 1) -> RawStepper:
+    """The bench's raw stepper over `count` MjData at the first `count` states of a freshly reset
+    env, its controls held at the reset's (also written into the worlds, for the plain loops)."""
     import mixline
 
     env = mixline.make_env(task, num_envs=num_envs, seed=0, num_threads=1)
     env.reset()
-    m, states, ctrl = env.mj_model, env.get_physics_state(range(count)), env.backend.ctrl.numpy()
-    datas = [mujoco.MjData(m) for _ in range(count)]
-    for d, s, c in zip(datas, states, ctrl):
-        mujoco.mj_setState(m, d, s, FULL_PHYSICS)
+    ctrl = env.backend.ctrl.numpy()[:count].copy()
+    raw = RawStepper(env.mj_model, count, env.backend.substeps, threads)
+    raw.load(env.get_physics_state(range(count)), ctrl[None])
+    for d, c in zip(raw.datas, ctrl):
         d.ctrl[:] = c
-        mujoco.mj_forward(m, d)
-    substeps = env.backend.substeps
     env.close()
-    return m, substeps, datas
+    return raw
 
 
 def step_until(m, datas, substeps: int, t_end: float) -> int:
@@ -58,7 +56,8 @@ def step_until(m, datas, substeps: int, t_end: float) -> int:
 
 
 def process_worker(conn, task: str, num_envs: int, count: int, seconds: float) -> None:
-    m, substeps, datas = make_worlds(task, num_envs, count)
+    raw = make_worlds(task, num_envs, count)
+    m, substeps, datas = raw.model, raw.substeps, raw.datas
     conn.send("ready")
     while (start := conn.recv()) is not None:
         while time.time() < start:  # a common start time: the processes' slices overlap exactly
@@ -78,9 +77,8 @@ def main() -> None:
     n, T, S = args.num_envs, args.threads, args.slice
     if not (1 <= T <= n and n % T == 0):
         raise SystemExit(f"--threads ({T}) must divide --num-envs ({n})")
-    from mixline.sim.cpu import WorldPool
-
-    m, substeps, datas = make_worlds(args.task, n, n)
+    raw = make_worlds(args.task, n, n, T)
+    m, substeps, datas = raw.model, raw.substeps, raw.datas
     ctx = mp.get_context("spawn")  # no fork of a process that holds torch's thread pools
     pipes = []
     for _ in range(T):
@@ -89,15 +87,11 @@ def main() -> None:
         pipes.append(parent)
     for p in pipes:
         p.recv()
-    pool = WorldPool(n, T)
 
-    def world_pool():
-        def block(ids):
-            for i in ids:
-                mujoco.mj_step(m, datas[i], substeps)
+    def world_pool():  # exactly the raw bound of `mixline bench env`
         t_end, count = time.time() + S, 0
         while time.time() < t_end:
-            pool.run(block)
+            raw.step(count)
             count += n
         return count
 
@@ -127,7 +121,7 @@ def main() -> None:
             samples[k].append(configs[k]() / S)
     for p in pipes:
         p.send(None)
-    pool.close()
+    raw.close()
     base = samples["1 thread"]
     out = {"task": args.task, "num_envs": n, "threads": T, "rounds": args.rounds, "slice_seconds": S,
            "world_steps_per_s": {k: statistics.median(v) for k, v in samples.items()},
