@@ -101,9 +101,14 @@ def test_failures_terminate_and_are_named(failure):
         elif failure == "ejected":
             d.qpos[cup + 2] = 1.5
         else:  # cup arm's elbow nearly straight: the singular configuration
-            d.qpos[m.joint("cup_arm/joint4").qposadr[0]] = -0.08
+            d.qpos[m.joint("cup_arm/joint4").qposadr[0]] = ELBOW
 
+    # -0.105: past the 0.05 rad safety margin, short of the 0.03 rad at which the limit acts; the
+    # elbow's target goes there too, so its servo does not pull it back within the step.
+    ELBOW = -0.105
     _edit_state(env, edit)
+    if failure == "unsafe_pose":
+        env.task.targets[0, 9 + 3] = ELBOW  # cup arm (columns 9-17), joint 4
     _, _, term, trunc, info = env.step(torch.zeros(1, 18))
     assert bool(term[0]) and not bool(trunc[0])
     assert bool(info[f"failure/{failure}"][0])

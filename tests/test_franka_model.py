@@ -93,7 +93,9 @@ def test_arm_does_not_collide_with_itself_but_with_the_other_arm(model):
 
 
 def test_servos_hold_a_pose_without_sagging(model):
-    """Gravity compensation plus PD servos: after 1 s the arm stays within 1 mrad of its targets."""
+    """Gravity compensation plus PD servos: after 1 s the arm stays within 1 mrad of its targets.
+    Open fingers rest where their limit starts to act, `FINGER_LIMIT_MARGIN` inside 4 cm."""
+    from mixline.sim.franka import FINGER_LIMIT_MARGIN, FINGER_MAX
     from mixline.sim.scene import CUP_ARM_HOME, SPOON_ARM_HOME
     d = mujoco.MjData(model)
     home = np.array(SPOON_ARM_HOME + CUP_ARM_HOME)
@@ -102,4 +104,35 @@ def test_servos_hold_a_pose_without_sagging(model):
     d.qpos[adr] = home
     d.ctrl[:] = home
     mujoco.mj_step(model, d, 240)
-    assert np.abs(d.qpos[adr] - home).max() < 1e-3
+    rest = np.minimum(home, np.tile([np.inf] * 7 + [FINGER_MAX - FINGER_LIMIT_MARGIN] * 2, 2))
+    assert np.abs(d.qpos[adr] - rest).max() < 1e-3
+
+
+def test_joint_limits_hold_under_random_actions():
+    """Uniform random actions with contacts (16 coffee envs, 300 steps, both gripper modes): no arm
+    joint goes more than 0.01 rad, no finger more than 2 mm past the published range."""
+    from mixline.bench.joint_limits import run_check
+    r = run_check(num_envs=16, steps=300, seeds=(0, 4))
+    assert r["arm_max_rad"] <= 0.01, r["runs"]
+    assert r["finger_max_m"] <= 0.002, r["runs"]
+
+
+def test_joint_limit_check_fails_with_mujocos_default_limits():
+    """The check can fail: with MuJoCo's default limit parameters (the model before the fix) the
+    fingers go centimetres past their range."""
+    from mixline.bench.joint_limits import worst_excess
+    from mixline.envs.registry import make_env
+    env = make_env("coffee/grasp_lift", num_envs=16, seed=0, gripper="learned")
+    m = env.mj_model
+    limited = np.flatnonzero(m.jnt_limited)
+    m.jnt_solref[limited] = (0.02, 1.0)
+    m.jnt_solimp[limited] = (0.9, 0.95, 0.001, 0.5, 2.0)
+    m.jnt_margin[limited] = 0.0
+    fingers = [m.joint(f"{a}finger_{s}").id for a in ARMS for s in ("left", "right")]
+    m.dof_armature[m.jnt_dofadr[fingers]] = 0.1
+    m.actuator_biasprm[[m.actuator(f"{a}act_finger_{s}").id for a in ARMS for s in ("left", "right")], 2] = -40.0
+    try:
+        w = worst_excess(env, steps=300, seed=0)
+    finally:
+        env.close()
+    assert w[:, 7:].max() > 0.01  # > 1 cm

@@ -1,5 +1,5 @@
-"""`mixline bench env|ppo|soak|cql`: env throughput against raw MuJoCo, the PPO learner, the soak test,
-and offline (CQL/BC) update speed."""
+"""`mixline bench env|ppo|soak|cql|limits`: env throughput against raw MuJoCo, the PPO learner, the soak
+test, offline (CQL/BC) update speed, and how far the Pandas go past their joint ranges."""
 from __future__ import annotations
 
 import argparse
@@ -46,7 +46,8 @@ def add_parser(subparsers) -> None:
     q.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     q.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts for the update")
     q.add_argument("--repeats", type=int, default=5)
-    q.add_argument("--train-iterations", type=int, default=20, help="real training iterations (0 = skip)")
+    q.add_argument("--train-iterations", type=int, default=10,
+                   help="real training iterations per round (2 rounds, each followed by the raw replay of its physics; 0 = skip)")
     q.add_argument("--json", action="store_true")
     q.add_argument("--out", default=None)
     q.add_argument("--quiet", action="store_true")
@@ -85,6 +86,20 @@ def add_parser(subparsers) -> None:
     c.add_argument("--json", action="store_true")
     c.add_argument("--out", default=None)
     c.add_argument("--quiet", action="store_true")
+    lim = targets.add_parser(
+        "limits", help="worst excess of the Pandas' joints past their published ranges under random actions",
+        description="Steps coffee envs with uniform random actions (both arms flail into the table, the shelves, "
+                    "the objects and each other) and records, after every control step, how far each joint is "
+                    "past the published Panda range (REFERENCE.md section 4). Bars: arm joints 0.01 rad, "
+                    "fingers 2 mm; exit status 1 when a bar is missed.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    lim.add_argument("--task", default="coffee/grasp_lift")
+    lim.add_argument("--num-envs", type=int, default=16)
+    lim.add_argument("--steps", type=int, default=300)
+    lim.add_argument("--seeds", type=int, default=8, help="runs per gripper mode, seeds 0..N-1")
+    lim.add_argument("--json", action="store_true")
+    lim.add_argument("--out", default=None)
+    lim.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
 
 
@@ -111,6 +126,8 @@ def run(args) -> int:
         return _run_soak(args, log)
     if args.bench_target == "cql":
         return _run_cql(args, log)
+    if args.bench_target == "limits":
+        return _run_limits(args)
     if args.bench_target != "env":  # argparse restricts the choices; kept for direct callers
         raise ConfigError(f"unknown bench target '{args.bench_target}'")
     from mixline.bench.env_throughput import BenchConfig, format_table, run_benchmark
@@ -137,13 +154,15 @@ def _run_ppo(args, log) -> int:
     r = run_benchmark(args.task, args.preset, args.sets, args.threads, args.repeats, args.train_iterations, log)
     lines = [f"PPO update, {r['horizon']}x{r['num_envs']} samples, {r['epochs']} epochs x {r['minibatches']} "
              f"minibatches, hidden {r['hidden']} ({'shared' if r['shared'] else 'separate'} actor/critic):"]
-    lines += [f"  {u['threads']} thread(s): {u['update_s_median']:.3f} s per update, {u['samples_per_s']:.0f} samples/s"
+    lines += [f"  {u['threads']} thread(s): {u['update_s_median']:.3f} s per update, {u['samples_per_s']:.0f} samples/s, "
+              f"{u['fraction_of_matmul_bound']:.2f} of its matmul bound ({u['matmul_bound_s']:.3f} s)"
               for u in r["update"]]
     if "training" in r:
         t = r["training"]
         lines.append(f"training ({t['iterations_timed']} iterations): sim {100 * t['sim_fraction']:.1f}%, learn "
                      f"{100 * t['learn_fraction']:.1f}%, other {100 * t['other_fraction']:.1f}%, "
-                     f"{t['env_steps_per_s']:.0f} env steps/s")
+                     f"{t['env_steps_per_s']:.0f} env steps/s = {t['train_over_raw']:.2f} of raw MuJoCo on the same "
+                     f"worlds ({', '.join(f'{x:.0f}' for x in t['raw_env_steps_per_s'])} steps/s)")
     return _emit(args, r, "\n".join(lines))
 
 
@@ -171,5 +190,20 @@ def _run_soak(args, log) -> int:
         raise ConfigError("--num-envs and --steps must be >= 1 and 0 <= --warmup-cycles < --cycles")
     r = run_soak(tasks, args.num_envs, args.cycles, args.steps, args.warmup_cycles, args.seed, log,
                  inject=not args.no_inject)
+    _emit(args, r, format_table(r))
+    return 0 if r["passed"] else 1
+
+
+def _run_limits(args) -> int:
+    from mixline.bench.joint_limits import format_table, run_check
+    from mixline.envs.registry import REGISTRY
+
+    if args.task not in REGISTRY or not args.task.startswith("coffee/"):
+        raise ConfigError(f"--task must be a coffee task, got {args.task!r}")
+    if args.num_envs < 1 or args.steps < 1 or args.seeds < 1:
+        raise ConfigError("--num-envs, --steps and --seeds must be >= 1")
+    r = run_check(args.task, args.num_envs, args.steps, seeds=tuple(range(args.seeds)))
+    from mixline.bench.env_throughput import machine_info
+    r["machine"] = machine_info()
     _emit(args, r, format_table(r))
     return 0 if r["passed"] else 1

@@ -41,9 +41,25 @@ FINGER_FORCE = 70.0  # N, continuous grasp force
 # for MuJoCo, so the fingers get a servo that saturates at the gripper's rated force; position
 # stiffness is integrated explicitly, so the servo's natural frequency must suit the 240 Hz step).
 ARM_KP, ARM_KV = 400.0, 80.0
-FINGER_KP, FINGER_KV = 1000.0, 40.0
-FINGER_ARMATURE = 0.1  # sqrt(kp / (m + armature)) * dt must stay well below 1: kp is explicit
+# The finger's armature stands for the reflected inertia of the Franka Hand's screw drive, which
+# resists being backdriven; kv is the servo's critical damping at that inertia, 2 sqrt(kp (m + a)).
+# With armature 0.1 and kv 40 a finger ran at up to ~1 m/s, far faster than a screw-driven hand, and a
+# pad dragged along the table slid 3-9 mm past its stop; now it runs at most ~0.2 m/s.
+FINGER_KP, FINGER_KV = 1000.0, 200.0
+FINGER_ARMATURE = 10.0  # sqrt(kp / (m + armature)) * dt must stay well below 1: kp is explicit
 ARM_ARMATURE = 0.1  # reflected rotor inertia; keeps the stiff servos stable at 240 Hz
+
+# Joint limits. MuJoCo's default limit (time constant 0.02 s, impedance 0.9-0.95) let uniform random
+# actions push the fingers 4.7 cm and joint 6 0.033 rad past their published ranges. Here the
+# limit is as stiff as the timestep allows (time constant 2 dt, the floor MuJoCo's refsafe keeps;
+# damping ratio 0.5) and nearly hard (impedance 0.9999), and it acts from `margin` inside the
+# range, as a robot's controller brakes before its mechanical stop: a joint driven into its limit
+# rests `margin` short of it. The arm's margin must cover one substep of a flung wrist (up to
+# ~9 rad/s x 1/240 s under random actions); 0.01-0.02 rad let joint 6 through (docs/physics.md).
+LIMIT_DAMPRATIO = 0.5
+LIMIT_SOLIMP = (0.99, 0.9999, 0.001, 0.5, 2.0)
+ARM_LIMIT_MARGIN = 0.03  # rad
+FINGER_LIMIT_MARGIN = 0.0015  # m
 
 # Collision capsules per link in its DH frame: (from, to, radius). Rough hulls of the real links.
 LINK_CAPSULES = (
@@ -74,8 +90,14 @@ def arm_joint_names(prefix: str) -> list[str]:
     return [f"{prefix}joint{i}" for i in range(1, 8)] + [f"{prefix}finger_left", f"{prefix}finger_right"]
 
 
-def panda_body_xml(prefix: str, pos, quat, material: str = "panda_white") -> str:
-    """The kinematic tree of one Panda, mounted at `pos` with orientation `quat` (w, x, y, z)."""
+def _limit_xml(timestep: float, margin: float) -> str:
+    return (f'solreflimit="{2 * timestep:.6g} {LIMIT_DAMPRATIO}" solimplimit="{_fmt(LIMIT_SOLIMP)}" '
+            f'margin="{margin}"')
+
+
+def panda_body_xml(prefix: str, pos, quat, material: str = "panda_white", timestep: float = 1.0 / 240.0) -> str:
+    """The kinematic tree of one Panda, mounted at `pos` with orientation `quat` (w, x, y, z);
+    `timestep` (the physics step) sets the joint limits' stiffness."""
     out = [f'<body name="{prefix}link0" pos="{_fmt(pos)}" quat="{_fmt(quat)}">',
            f'<geom name="{prefix}base" type="capsule" fromto="-0.04 0 0.07 -0.04 0 0.15" size="0.07" '
            f'material="{material}" mass="2.8"/>']
@@ -86,7 +108,7 @@ def panda_body_xml(prefix: str, pos, quat, material: str = "panda_white") -> str
         out.append(f'<body name="{prefix}link{n}" pos="{_fmt(_link_pos(a, d, alpha))}" '
                    f'quat="{_fmt(_quat_rx(alpha))}" gravcomp="1">')
         out.append(f'<joint name="{prefix}joint{n}" range="{lo:.4f} {hi:.4f}" armature="{ARM_ARMATURE}" '
-                   f'damping="0.1"/>')
+                   f'damping="0.1" {_limit_xml(timestep, ARM_LIMIT_MARGIN)}/>')
         caps = LINK_CAPSULES[i]
         for k, (p0, p1, r) in enumerate(caps):
             out.append(f'<geom name="{prefix}link{n}_c{k}" type="capsule" fromto="{_fmt(p0)} {_fmt(p1)}" '
@@ -102,7 +124,7 @@ def panda_body_xml(prefix: str, pos, quat, material: str = "panda_white") -> str
     for side, sign in (("left", 1), ("right", -1)):
         out.append(f'<body name="{prefix}finger_{side}" pos="0 0 {FINGER_ORIGIN}" gravcomp="1">')
         out.append(f'<joint name="{prefix}finger_{side}" type="slide" axis="0 {sign} 0" range="0 {FINGER_MAX}" '
-                   f'damping="2" armature="{FINGER_ARMATURE}"/>')
+                   f'damping="2" armature="{FINGER_ARMATURE}" {_limit_xml(timestep, FINGER_LIMIT_MARGIN)}/>')
         # Outer finger body, then a high-friction pad whose inner face sits exactly at the joint value.
         out.append(f'<geom name="{prefix}finger_{side}_c" type="box" size="0.009 0.006 0.026" '
                    f'pos="0 {sign * 0.012} 0.026" mass="{FINGER_MASS * 0.7:.4f}" material="panda_dark"/>')

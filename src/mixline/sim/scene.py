@@ -112,7 +112,7 @@ def coffee_scene_xml(physics: PhysicsOptions = PhysicsOptions()) -> str:
     bowl_x = SPOON_HANDLE_HALF[0] + SPOON_BOWL_HALF[0]
     arms = []
     for prefix, base in zip(ARMS, (SPOON_BASE, CUP_BASE)):
-        arms.append(franka.panda_body_xml(prefix, base, (1, 0, 0, 0)))
+        arms.append(franka.panda_body_xml(prefix, base, (1, 0, 0, 0), timestep=physics.timestep))
     actuators = "\n".join(franka.panda_actuator_xml(p) for p in ARMS)
     excludes = "\n".join(franka.panda_exclude_xml(p) for p in ARMS)
     return f"""

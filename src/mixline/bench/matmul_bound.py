@@ -1,0 +1,65 @@
+"""The matrix-multiplication bound of a piece of learner code.
+
+`matmul_bound(fn)` runs `fn` once under the torch profiler, collects every matrix multiplication it
+made (aten::mm, addmm, bmm, baddbmm, with their shapes), then times each distinct shape alone on
+fresh tensors at the current thread count. The bound is the sum over the recorded calls of their
+timed cost: what `fn` would take if it did nothing but its matmuls. A learner's
+`fraction_of_matmul_bound` is that bound divided by its measured time (1.0 = nothing but matmuls).
+"""
+from __future__ import annotations
+
+import statistics
+import time
+from collections import Counter
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+MATMULS = {
+    "aten::mm": lambda a: torch.mm(a[0], a[1]),
+    "aten::addmm": lambda a: torch.addmm(a[0], a[1], a[2]),
+    "aten::bmm": lambda a: torch.bmm(a[0], a[1]),
+    "aten::baddbmm": lambda a: torch.baddbmm(a[0], a[1], a[2]),
+}
+ARITY = {"aten::mm": 2, "aten::addmm": 3, "aten::bmm": 2, "aten::baddbmm": 3}
+
+
+def recorded_matmuls(fn) -> Counter:
+    """{(op name, input shapes): calls} of the matmuls one call of `fn` makes."""
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        fn()
+    calls: Counter = Counter()
+    for evt in prof.events():
+        if evt.name in MATMULS:
+            shapes = tuple(tuple(s) for s in evt.input_shapes[:ARITY[evt.name]])
+            calls[(evt.name, shapes)] += 1
+    return calls
+
+
+def time_matmul(name: str, shapes, dtype=torch.float32, min_seconds: float = 0.05) -> float:
+    """Median seconds of one call of matmul `name` on random tensors of `shapes`."""
+    g = torch.Generator().manual_seed(0)
+    args = [torch.randn(s, generator=g, dtype=dtype) for s in shapes]
+    op = MATMULS[name]
+    for _ in range(3):
+        op(args)
+    per_call = []
+    while sum(per_call) * 5 < min_seconds or len(per_call) < 5:
+        n = 20
+        t0 = time.perf_counter()
+        for _ in range(n):
+            op(args)
+        per_call.append((time.perf_counter() - t0) / n)
+    return statistics.median(per_call)
+
+
+def matmul_bound(fn) -> dict:
+    """The matmuls `fn` makes, each timed alone: {"bound_s", "calls", "shapes"}."""
+    calls = recorded_matmuls(fn)
+    shapes = []
+    total = 0.0
+    for (name, shp), n in sorted(calls.items()):
+        t = time_matmul(name, shp)
+        total += n * t
+        shapes.append({"op": name, "shapes": [list(s) for s in shp], "calls": n, "s_per_call": round(t, 7)})
+    return {"bound_s": total, "calls": sum(calls.values()), "shapes": shapes}
