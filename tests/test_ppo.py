@@ -407,3 +407,31 @@ def test_cql_ppo_value_of_off_policy_states_stays_bounded_once_the_constraint_ho
     assert linear > 20.0, linear  # the literal Lagrangian keeps raising V(D) (measured: 61)
     with pytest.raises(ConfigError, match="ppo.cql_penalty"):
         PPOConfig(cql_penalty="hinge").validate()
+
+
+def _cpu_preset_updates(sets: list[str], updates: int = 2):
+    """The cpu preset's model and PPO update on a synthetic coffee-shaped batch, `updates` times."""
+    from mixline.bench.ppo_learner import ACTION_DIM, OBS_DIM, synthetic_storage
+    from mixline.tasks.coffee.task import CoffeeTask
+    cfg = make_config("coffee/grasp_lift", "cpu", sets)
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    model = cfg.ppo.build_model(OBS_DIM, ACTION_DIM, groups=CoffeeTask.action_groups)
+    ppo = PPO(model, cfg.ppo)
+    st = synthetic_storage(cfg, cfg.run.num_envs, g, model.value_dim)
+    adv, ret = ppo.returns(st, torch.zeros(cfg.run.num_envs, model.value_dim))
+    stats = [ppo.update(st, adv, ret, g) for _ in range(updates)]
+    return [p.detach().clone() for p in model.parameters()], stats[-1]
+
+
+def test_fused_and_compiled_update_learns_what_the_reference_update_learns():
+    """Adam's fused kernel and the torch.compile'd loss change speed, not learning: after two full
+    updates of the cpu preset (40 minibatch steps) the parameters match the reference path (the
+    per-parameter Adam loop, eager loss) within float32 rounding, and so do the logged statistics."""
+    ref, ref_stats = _cpu_preset_updates(["ppo.fused_optimizer=false", "ppo.compile=false"])
+    fast, fast_stats = _cpu_preset_updates(["ppo.fused_optimizer=true", "ppo.compile=true"])
+    assert max(float((a - b).abs().max()) for a, b in zip(ref, fast)) < 1e-5
+    moved = max(float((a - b).abs().max()) for a, b in zip(ref, _cpu_preset_updates(["ppo.fused_optimizer=false"], 1)[0]))
+    assert moved > 1e-3  # the second update changed the parameters by far more than the tolerance
+    for k, v in ref_stats.items():
+        assert fast_stats[k] == pytest.approx(v, rel=1e-4, abs=1e-6), k

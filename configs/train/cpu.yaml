@@ -1,9 +1,13 @@
 # Tuned for a 2-core CPU (measured: docs/RESULTS.md). 64 envs keep both physics threads busy;
-# a 32-step horizon gives an update every ~0.5 s; 4 minibatches x 5 epochs.
-coffee_env: &coffee_env {gripper: auto, truncate_on_success: true}  # coffee tasks' env keys
+# a 32-step horizon gives an update every ~0.5 s; 4 minibatches x 5 epochs. The env's scoring and
+# the PPO loss and rollout policy are compiled (torch.compile, ~30 s once per run): 0.51 -> 0.41 s
+# per iteration in an interleaved A/B (docs/notebook/2026-12-18.md), same learning within float32
+# rounding (tests/test_ppo.py).
+coffee_env: &coffee_env {gripper: auto, truncate_on_success: true, compiled: true}  # coffee tasks' env keys
 defaults:
   run: {num_envs: 64, max_iterations: 20000, max_minutes: 88, checkpoint_every: 25, stop_success: 0.95}
-  ppo: {horizon: 32, epochs: 5, minibatches: 4, shared: false, actor_per_arm: true, init_log_std: -1.0, lr_schedule: fixed, lr: 3.0e-4}
+  ppo: {horizon: 32, epochs: 5, minibatches: 4, shared: false, actor_per_arm: true, init_log_std: -1.0, lr_schedule: fixed, lr: 3.0e-4,
+        compile: true}
 tasks:
   coffee/grasp_lift:
     # Per-arm credit, the grasp_pose term, lift weight 10 and the auto gripper's latch (auto_hold):

@@ -21,6 +21,7 @@ team reward an arm's advantage carries the other arm's luck (measured in docs/RE
 """
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 from typing import Literal
@@ -72,6 +73,9 @@ class PPOConfig:
     cql_alpha_lr: float = 1e-3
     cql_batch: int = 256  # offline states per minibatch
     cql_memory: int = 10  # iterations of own rollouts kept as D when there is no dataset
+    # speed (results equal within floating-point tolerance: tests/test_ppo.py)
+    fused_optimizer: bool = True  # Adam's fused kernel; false: PyTorch's per-parameter loop
+    compile: bool = False  # torch.compile the minibatch loss, forward and backward (~10 s at the first update)
 
     def validate(self) -> None:
         for key in ("horizon", "epochs", "minibatches"):
@@ -121,7 +125,8 @@ class PPO:
     def __post_init__(self):
         self.lr = self.cfg.lr
         self.skipped_steps = 0  # minibatch steps dropped for a non-finite loss or gradient (whole run)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.lr)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.lr, fused=self.cfg.fused_optimizer or None)
+        self._losses = torch.compile(self.losses, dynamic=False) if self.cfg.compile else self.losses
         if self.cfg.cql:
             self.log_alpha_prime = torch.zeros((), requires_grad=True)
             self.alpha_opt = torch.optim.Adam([self.log_alpha_prime], lr=self.cfg.cql_alpha_lr)
@@ -169,24 +174,33 @@ class PPO:
         self._old_log_std = model.log_std.detach().clone()  # the std the rollout sampled with
         total = data["obs"].shape[0]
         size = max(1, total // cfg.minibatches)
-        sums: dict[str, float] = {}
-        steps = 0
+        rows: list[torch.Tensor] = []  # one row of STATS per minibatch step, read once at the end
+        lrs, skipped = [], 0
         for _ in range(cfg.epochs):
             perm = torch.randperm(total, generator=generator, device=data["obs"].device)
             for start in range(0, size * cfg.minibatches, size):
                 mb = {k: v[perm[start:start + size]] for k, v in data.items()}
+                mb["old_log_std"] = self._old_log_std
                 if cfg.cql:
                     mb["offline_obs"] = self._offline_states(generator)
-                stats = self._step(mb)
-                for k, v in stats.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                steps += 1
-        out = {k: v / steps for k, v in sums.items()}
-        out["ppo/skipped_steps"] = sums["ppo/skipped_steps"]  # a count, not a mean
+                row, ok = self._step(mb)
+                rows.append(row)
+                lrs.append(self.lr)
+                skipped += not ok
+        means = torch.stack(rows).nanmean(0).tolist()  # CQL columns are NaN while D is still empty
+        out = {k: v for k, v in zip(self._stat_names(), means) if not math.isnan(v)}
+        out.update({"ppo/lr_mean": sum(lrs) / len(lrs), "ppo/skipped_steps": float(skipped)})  # a count
         out["lr"] = self.lr  # after the last minibatch (what the next update starts from)
         return out
 
-    def _step(self, mb: dict[str, torch.Tensor]) -> dict[str, float]:
+    STATS = ("loss/policy", "loss/value", "loss/entropy", "loss/bounds", "ppo/kl", "ppo/clip_fraction")
+
+    def _stat_names(self) -> tuple[str, ...]:
+        return self.STATS + ("ppo/grad_norm",) + (("cql/gap", "cql/alpha_prime") if self.cfg.cql else ())
+
+    def losses(self, mb: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(loss, STATS as one tensor, CQL gap or None) of a minibatch: tensor math only, no host
+        reads, so `ppo.compile` can hand it to torch.compile whole (forward and backward)."""
         cfg, model = self.cfg, self.model
         mask = mb["loss_mask"]
         active = mask.sum(-1).clamp_min(1.0)
@@ -194,14 +208,7 @@ class PPO:
         log_std = model.log_std.expand_as(mu)
         log_prob = gaussian_log_prob(mb["actions"], mu, log_std, mask, model.credit)  # (B, K)
         with torch.no_grad():
-            kl = gaussian_kl(mb["mu"], self._old_log_std.expand_as(mu), mu, log_std, mask).mean()
-            if distributed.enabled():  # every rank adapts the learning rate identically
-                kl = distributed.mean_scalar(kl).to(mu.dtype)
-        if cfg.lr_schedule == "adaptive":
-            self.lr = adapt_lr(self.lr, float(kl), cfg)
-            for g in self.optimizer.param_groups:
-                g["lr"] = self.lr
-        lr_used = self.lr
+            kl = gaussian_kl(mb["mu"], mb["old_log_std"].expand_as(mu), mu, log_std, mask).mean()
         ratio = torch.exp(log_prob - mb["log_prob"])
         adv = mb["advantages"]
         surrogate = -torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv).mean()
@@ -215,32 +222,46 @@ class PPO:
         b = cfg.soft_bound
         bounds = ((((mu - b).clamp_min(0) ** 2 + (mu + b).clamp_max(0) ** 2) * mask).sum(-1) / active).mean()
         loss = surrogate + cfg.value_coef * v_loss - cfg.entropy_coef * entropy + cfg.bounds_coef * bounds
-        cql_stats = {}
+        gap = None
         if cfg.cql and mb.get("offline_obs") is not None:
             gap = value_n.mean() - model.heads(mb["offline_obs"])[1].mean()  # E_ρ V − E_D V (normalized)
-            alpha_prime = self.log_alpha_prime.exp()
             # Only a violated constraint pushes V by default: nothing fits V on D's states, so the linear
             # Lagrangian α′·(gap − τ) has no minimum in V(D); with expert D it ran off (docs/RESULTS.md).
             excess = gap - cfg.cql_target
-            loss = loss + alpha_prime.detach() * (excess.clamp_min(0.0) if cfg.cql_penalty == "violation" else excess)
+            loss = loss + self.log_alpha_prime.detach().exp() * (
+                excess.clamp_min(0.0) if cfg.cql_penalty == "violation" else excess)
+        clip_frac = ((ratio - 1).abs() > cfg.clip).float().mean()
+        stats = torch.stack([surrogate, v_loss, entropy, bounds, kl, clip_frac]).detach()
+        return loss, stats, gap
+
+    def _step(self, mb: dict[str, torch.Tensor]) -> tuple[torch.Tensor, bool]:
+        """One gradient step; (its stats row, whether the step was applied)."""
+        cfg, model = self.cfg, self.model
+        loss, stats, gap = self._losses(mb)
+        if cfg.lr_schedule == "adaptive":  # the minibatch's KL before this step sets this step's rate
+            kl = stats[self.STATS.index("ppo/kl")]
+            if distributed.enabled():  # every rank adapts the learning rate identically
+                kl = distributed.mean_scalar(kl)
+            self.lr = adapt_lr(self.lr, float(kl), cfg)
+            for g in self.optimizer.param_groups:
+                g["lr"] = self.lr
+        extra = [torch.full((), math.nan), self.log_alpha_prime.detach().exp()] if cfg.cql else []
+        if gap is not None:
+            alpha_prime = self.log_alpha_prime.exp()
             shared_gap = distributed.mean_scalar(gap.detach()).to(gap.dtype) if distributed.enabled() else gap.detach()
             self.alpha_opt.zero_grad(set_to_none=True)
             (-(alpha_prime * (shared_gap - cfg.cql_target))).backward()  # dual ascent on α′
             self.alpha_opt.step()
-            cql_stats = {"cql/gap": gap.item(), "cql/alpha_prime": alpha_prime.item()}
+            extra = [gap.detach(), alpha_prime.detach()]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         distributed.average_gradients(model.parameters())
-        grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
-        skipped = not (torch.isfinite(loss) and torch.isfinite(grad_norm))
-        if skipped:  # NaN never reaches the weights (nor Adam's moments): drop this minibatch's step
+        grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm, foreach=True)
+        applied = bool(torch.isfinite(loss) & torch.isfinite(grad_norm))
+        if applied:
+            self.optimizer.step()
+        else:  # NaN never reaches the weights (nor Adam's moments): drop this minibatch's step
             self.skipped_steps += 1
             warnings.warn(f"PPO: non-finite loss or gradient, minibatch update skipped ({self.skipped_steps} so far)",
                           RuntimeWarning, stacklevel=2)
-        else:
-            self.optimizer.step()
-        clip_frac = ((ratio - 1).abs() > cfg.clip).float().mean()
-        return {"loss/policy": surrogate.item(), "loss/value": v_loss.item(), "loss/entropy": entropy.item(),
-                "loss/bounds": bounds.item(), "ppo/kl": kl.item(), "ppo/clip_fraction": clip_frac.item(),
-                "ppo/grad_norm": grad_norm.item(), "ppo/lr_mean": lr_used, "ppo/skipped_steps": float(skipped),
-                **cql_stats}
+        return torch.cat([stats, grad_norm.detach().reshape(1), *[e.reshape(1) for e in extra]]), applied

@@ -1,8 +1,9 @@
 """The matrix-multiplication bound of a piece of learner code.
 
 `matmul_bound(fn)` runs `fn` once under the torch profiler, collects every matrix multiplication it
-made (aten::mm, addmm, bmm, baddbmm, with their shapes), then times each distinct shape alone on
-fresh tensors at the current thread count. The bound is the sum over the recorded calls of their
+made (aten::mm, addmm, bmm, baddbmm, with their shapes and memory layouts: a backward pass
+multiplies transposed views), then times each distinct one alone on fresh tensors of the same
+shapes and layouts at the current thread count. The bound is the sum over the recorded calls of their
 timed cost: what `fn` would take if it did nothing but its matmuls. A learner's
 `fraction_of_matmul_bound` is that bound divided by its measured time (1.0 = nothing but matmuls).
 """
@@ -25,21 +26,37 @@ ARITY = {"aten::mm": 2, "aten::addmm": 3, "aten::bmm": 2, "aten::baddbmm": 3}
 
 
 def recorded_matmuls(fn) -> Counter:
-    """{(op name, input shapes): calls} of the matmuls one call of `fn` makes."""
+    """{(op name, input shapes, input strides): calls} of the matmuls one call of `fn` makes."""
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
         fn()
     calls: Counter = Counter()
     for evt in prof.events():
         if evt.name in MATMULS:
-            shapes = tuple(tuple(s) for s in evt.input_shapes[:ARITY[evt.name]])
-            calls[(evt.name, shapes)] += 1
+            k = ARITY[evt.name]
+            shapes = tuple(tuple(s) for s in evt.input_shapes[:k])
+            strides = tuple(tuple(s) for s in (getattr(evt, "structured_input_strides", None) or [()] * k)[:k])
+            calls[(evt.name, shapes, strides)] += 1
     return calls
 
 
-def time_matmul(name: str, shapes, dtype=torch.float32, min_seconds: float = 0.05) -> float:
-    """Median seconds of one call of matmul `name` on random tensors of `shapes`."""
+def _tensor_like(shape, strides, g: torch.Generator, dtype) -> torch.Tensor:
+    """A random tensor of `shape`, laid out with `strides` where they are a permuted dense layout
+    (a transposed view); otherwise contiguous (e.g. a broadcast bias)."""
+    shape, strides = tuple(shape), tuple(strides or ())
+    if len(strides) == len(shape) and all(s > 0 for s in strides):
+        order = sorted(range(len(shape)), key=lambda i: -strides[i])  # outermost dimension first
+        t = torch.randn([shape[i] for i in order], generator=g, dtype=dtype).permute(
+            [order.index(i) for i in range(len(shape))])
+        if t.stride() == strides:
+            return t
+    return torch.randn(shape, generator=g, dtype=dtype)
+
+
+def time_matmul(name: str, shapes, strides=None, dtype=torch.float32, min_seconds: float = 0.05) -> float:
+    """Median seconds of one call of matmul `name` on random tensors of `shapes` (and `strides`)."""
     g = torch.Generator().manual_seed(0)
-    args = [torch.randn(s, generator=g, dtype=dtype) for s in shapes]
+    strides = strides or [()] * len(shapes)
+    args = [_tensor_like(s, st, g, dtype) for s, st in zip(shapes, strides)]
     op = MATMULS[name]
     for _ in range(3):
         op(args)
@@ -58,8 +75,9 @@ def matmul_bound(fn) -> dict:
     calls = recorded_matmuls(fn)
     shapes = []
     total = 0.0
-    for (name, shp), n in sorted(calls.items()):
-        t = time_matmul(name, shp)
+    for (name, shp, strides), n in sorted(calls.items()):
+        t = time_matmul(name, shp, strides)
         total += n * t
-        shapes.append({"op": name, "shapes": [list(s) for s in shp], "calls": n, "s_per_call": round(t, 7)})
+        shapes.append({"op": name, "shapes": [list(s) for s in shp], "strides": [list(s) for s in strides],
+                       "calls": n, "s_per_call": round(t, 7)})
     return {"bound_s": total, "calls": sum(calls.values()), "shapes": shapes}

@@ -45,6 +45,8 @@ class OnPolicyRunner:
         self.model = cfg.ppo.build_model(env.obs_dim, env.action_dim, groups=env.task.action_groups).to(self.device)
         distributed.broadcast_module(self.model)  # every rank starts from rank 0's parameters
         self.ppo = PPO(self.model, cfg.ppo)
+        # the rollout's policy and value evaluation (ppo.compile: one compiled graph for the batch)
+        self._act = torch.compile(self.model.mean_and_value, dynamic=False) if cfg.ppo.compile else self.model.mean_and_value
         if cfg.ppo.cql and cfg.ppo.cql_dataset:  # CQL+PPO: D = the dataset's states
             from mixline.data.dataset import load_flat
             flat = load_flat(cfg.ppo.cql_dataset, obs_dim=env.obs_dim)
@@ -118,7 +120,7 @@ class OnPolicyRunner:
         std = log_std.exp()
         for _ in range(cfg.horizon):
             act_mask, loss_mask = self.wait.masks(self.subgoal, n)
-            mu, value = model.mean_and_value(obs)
+            mu, value = self._act(obs)
             actions = mu + std * torch.randn(mu.shape, generator=self.generator, device=self.device)
             log_prob = gaussian_log_prob(actions, mu, log_std, loss_mask, model.credit)
             t0 = time.perf_counter()
@@ -130,7 +132,7 @@ class OnPolicyRunner:
                 faults += int(info["physics_fault"].sum())
             if "final_obs" in info and bool(truncated.any()):
                 # time-out bootstrap: a truncated episode would have continued
-                reward = reward + cfg.gamma * model.value(info["final_obs"]) * truncated[:, None]
+                reward = reward + cfg.gamma * self._act(info["final_obs"])[1] * truncated[:, None]
             st.add(obs=obs, actions=actions, loss_mask=loss_mask, log_prob=log_prob, mu=mu, values=value,
                    rewards=reward, dones=done)
             for k, v in info["reward_terms"].items():
@@ -152,7 +154,7 @@ class OnPolicyRunner:
             self.subgoal = current_subgoal(info)
             obs = next_obs
         self.obs = obs
-        last_values = model.value(obs)
+        last_values = self._act(obs)[1]
         ep = {k: torch.cat(v) for k, v in episodes.items() if v}
         steps = cfg.horizon * n
         return {"last_values": last_values, "episodes": ep, "sim_s": sim_s, "faults": faults,
