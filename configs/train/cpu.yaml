@@ -20,6 +20,9 @@ tasks:
     # beside the cup). With the bank stage 1 was solved in 1 of 3 seeds, with the dense approach
     # in 2 of 3 (within 3.4M steps; docs/RESULTS.md). Success rates and the
     # stop rule count home starts only.
+    # The policy is selected, and the run stopped, by a held-out evaluation (64 home starts on a seed
+    # of its own every 50 iterations; 95% twice in a row), not by the rolling training success.
+    run: {eval_every: 50, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
     ppo: {credit: per_arm}
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true, state_bank_fraction: 0.5}
     wait: {phases: []}

@@ -157,7 +157,9 @@ def run(args) -> int:
         runner.close()
     if not distributed.is_main():
         return 0 if reason != "interrupted" else 130
-    checkpoint.save_policy(run_dir / "policy_checkpoint.pt", runner.state_dict())
+    selected = runner.selected_state()  # the held-out best, when evaluations ran
+    checkpoint.save_policy(run_dir / "policy_checkpoint.pt", selected)
+    runner.model.load_state_dict(selected["model"])
     policy = DeterministicPolicy(runner.model.cpu()).eval()
     torch.set_num_threads(1)
     export_torchscript(policy, run_dir / "policy.pt")
@@ -166,6 +168,8 @@ def run(args) -> int:
                "env_steps": runner.env_steps, "wall_clock_s": round(runner.elapsed_s, 1),
                "rolling_success": runner.history[-1]["rollout/success_rolling"] if runner.history else 0.0,
                "wait_phase": runner.wait.phase_name, "policy": str(run_dir / "policy.pt"),
+               "selected_iteration": selected["iteration"],
+               "heldout_best": runner.best["success"] if runner.best["success"] >= 0 else None,
                "policy_checkpoint": str(run_dir / "policy_checkpoint.pt"),
                "onnx": str(onnx) if onnx else None, "world_size": distributed.world_size(),
                "ranks_in_sync": in_sync}

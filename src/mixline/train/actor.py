@@ -70,6 +70,8 @@ class LoadedPolicy:
 
         from mixline.train import checkpoint
         p = Path(path)
+        if p.is_dir() and (p / "policy_checkpoint.pt").is_file():  # a finished run: the policy it selected
+            p = path = p / "policy_checkpoint.pt"
         raw = checkpoint.load_raw(p / "checkpoints" / "latest.pt" if p.is_dir() else p)
         self.offline = raw.get("format", "").startswith("mixline-offline")
         if self.offline:

@@ -28,8 +28,16 @@ class RunConfig:
     seed: int = 0
     learn_threads: int = 0  # torch threads for the update (0 = all cores); rollouts use 1
     checkpoint_every: int = 25  # iterations
-    stop_success: float = 0.0  # stop once the rolling task success reaches this (final wait phase; 0 = off)
+    stop_success: float = 0.0  # stop once the rolling task success reaches this (final wait phase; 0 = off;
+    #                            ignored when a held-out evaluation runs: then that decides)
     success_window: int = 200  # finished episodes in the rolling success rate
+    # held-out evaluation (mixline.train.heldout): selects the policy and stops the run
+    eval_every: int = 0  # iterations between evaluations (0 = none)
+    eval_episodes: int = 64
+    eval_seed: int | None = None  # default: seed + 100003, never a training seed
+    eval_bank: str = ""  # insert/stir: held-out start states (a bank training does not use)
+    eval_target: float = 0.0  # stop once the held-out success reaches this ...
+    eval_consecutive: int = 2  # ... this many evaluations in a row (0 target: never)
     # "cpu" (MuJoCo C on threads), "cuda[:K]" (MuJoCo Warp; under torchrun "cuda" = each rank's
     # local GPU) or "warp-cpu" (MuJoCo Warp on its CPU device, for checks)
     device: str = "cpu"
@@ -41,6 +49,13 @@ class RunConfig:
         require(self.checkpoint_every >= 1,
                 f"config key 'run.checkpoint_every' must be >= 1, got {self.checkpoint_every}")
         require(self.success_window >= 1, f"config key 'run.success_window' must be >= 1, got {self.success_window}")
+        require(self.eval_every >= 0, f"config key 'run.eval_every' must be >= 0, got {self.eval_every}")
+        require(self.eval_episodes >= 1, f"config key 'run.eval_episodes' must be >= 1, got {self.eval_episodes}")
+        require(0 <= self.eval_target <= 1, f"config key 'run.eval_target' must be in [0, 1], got {self.eval_target}")
+        require(self.eval_consecutive >= 1,
+                f"config key 'run.eval_consecutive' must be >= 1, got {self.eval_consecutive}")
+        require(self.eval_seed is None or self.eval_seed != self.seed,
+                f"config key 'run.eval_seed' must differ from the training seed {self.seed}")
 
 
 @dataclass(frozen=True)

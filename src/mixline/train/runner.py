@@ -66,6 +66,9 @@ class OnPolicyRunner:
         self.recent_success: deque[bool] = deque(maxlen=cfg.run.success_window)
         self.obs = env.reset()
         self.runlog = RunLog(self.run_dir, tensorboard=writer)
+        self.heldout = None  # built at the first evaluation (an env of its own)
+        self.best = {"success": -1.0, "iteration": 0}  # the held-out best: checkpoints/best.pt
+        self.eval_streak = 0  # evaluations in a row at or above run.eval_target
 
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -77,6 +80,7 @@ class OnPolicyRunner:
                 "reached": self.reached.clone(), "subgoal": None if self.subgoal is None else self.subgoal.clone(),
                 "recent_success": list(self.recent_success), "history": self.history,
                 "skipped_steps": self.ppo.skipped_steps, "cql": self.ppo.cql_state_dict(),
+                "best": dict(self.best), "eval_streak": self.eval_streak,
                 "model_spec": {"obs_dim": self.env.obs_dim, "action_dim": self.env.action_dim,
                                "action_groups": dict(self.env.task.action_groups)}}
 
@@ -97,6 +101,8 @@ class OnPolicyRunner:
         self.recent_success.extend(d["recent_success"])
         self.history = list(d["history"])
         self.iteration, self.env_steps, self.elapsed_s = d["iteration"], d["env_steps"], d["elapsed_s"]
+        self.best = dict(d.get("best", {"success": -1.0, "iteration": 0}))
+        self.eval_streak = int(d.get("eval_streak", 0))
 
     def save(self, name: str = "latest") -> Path | None:
         """Rank 0 writes; under torch.distributed the others' env states are not saved (a resumed
@@ -231,7 +237,39 @@ class OnPolicyRunner:
         if advanced:
             self.log(f"iteration {self.iteration}: wait phase -> {self.wait.phase_name}")
         self.history.append(record)
+        r = self.cfg.run
+        if r.eval_every and self.iteration % r.eval_every == 0:
+            self._evaluate_heldout(record)
         return record
+
+    # -- held-out evaluation ----------------------------------------------------------------
+    def _evaluate_heldout(self, record: dict) -> None:
+        """Evaluates the current policy on the held-out starts (in `record`); keeps the best."""
+        from mixline.train.heldout import HeldOutEval
+        r = self.cfg.run
+        t0 = time.perf_counter()
+        torch.set_num_threads(1)
+        if self.heldout is None:
+            self.heldout = HeldOutEval(self.cfg, self.device, self.env.backend.num_threads)
+        success = distributed.broadcast_object(self.heldout.success(self.model, self.wait.state_dict())
+                                               if distributed.is_main() else None)
+        self.eval_streak = self.eval_streak + 1 if r.eval_target and success >= r.eval_target else 0
+        spent = time.perf_counter() - t0
+        self.elapsed_s += spent  # wall-clock budgets include the evaluations
+        record.update({"eval/success": success, "eval/streak": self.eval_streak, "eval/s": spent})
+        if success > self.best["success"]:
+            self.best = {"success": success, "iteration": self.iteration, "env_steps": self.env_steps}
+            self.save("best")
+        record["eval/best"] = self.best["success"]
+        self.log(f"iteration {self.iteration}: held-out success {success:.3f} (best {self.best['success']:.3f} "
+                 f"at {self.best['iteration']})")
+
+    def selected_state(self) -> dict:
+        """The policy the run stands for: the held-out best when evaluations ran, else the last."""
+        path = self.run_dir / "checkpoints" / "best.pt"
+        if self.best["success"] >= 0 and path.is_file():
+            return checkpoint.load(path)
+        return self.state_dict()
 
     def done_reason(self) -> str | None:
         r = self.cfg.run
@@ -240,6 +278,8 @@ class OnPolicyRunner:
         if r.max_minutes and self.elapsed_s >= 60 * r.max_minutes:
             return "max_minutes"
         final_phase = self.wait.phase == len(self.wait.phases) - 1
+        if r.eval_every:  # the held-out evaluation decides; training success does not
+            return "eval_target" if r.eval_target and final_phase and self.eval_streak >= r.eval_consecutive else None
         if (r.stop_success and final_phase and len(self.recent_success) >= r.success_window
                 and sum(self.recent_success) / len(self.recent_success) >= r.stop_success):
             return "stop_success"
@@ -283,3 +323,5 @@ class OnPolicyRunner:
     def close(self) -> None:
         self.runlog.close()
         self.env.close()
+        if self.heldout is not None:
+            self.heldout.close()
