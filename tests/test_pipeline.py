@@ -13,13 +13,26 @@ pytestmark = pytest.mark.timeout(600)
 def test_smoke_run_produces_every_artifact_and_resumes(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "run"
-    assert main(["run", "--preset", "smoke", "--out", str(out)]) == 0
+    assert main(["run", "--preset", "smoke", "--out", str(out), "--seed", "3", "--with-baseline"]) == 0
     first = capsys.readouterr()
     steps = json.loads(first.out.strip().splitlines()[-1])["steps"]
-    expected = {"1_train_grasp_lift", "1_bank_for_insert", "2_train_insert", "2_bank_for_stir", "3_train_stir",
-                "4_collect", "5_offline_cql", "5_offline_bc", "6_train_ppo_full", "7_eval_cql", "7_eval_bc",
-                "7_eval_ppo_full", "7_eval_chain", "8_video"}
+    expected = {"1_train_grasp_lift", "1_eval_grasp_lift", "1_bank_for_insert", "1_heldout_bank_for_insert",
+                "2_train_insert", "2_eval_insert", "2_bank_for_stir", "2_heldout_bank_for_stir", "3_train_stir",
+                "3_eval_stir", "4_collect", "5_offline_cql", "5_offline_bc", "6_train_ppo_full", "7_eval_cql",
+                "7_eval_bc", "7_eval_ppo_full", "7_eval_chain", "8_video"}
     assert set(steps) == expected
+    # one seed drives every step, each derived from it and recorded
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["seeds"] == {"train": 3, "bank": 503, "heldout_bank": 603, "expert_bank": 703, "collect": 4,
+                            "offline": 3, "stage_eval": 803, "eval": 1003}
+    assert json.loads((out / "train" / "grasp_lift" / "config.json").read_text())["run"]["seed"] == 3
+    assert json.loads((out / "steps" / "1_bank_for_insert.json").read_text())["seed"] == 503
+    assert json.loads((out / "steps" / "7_eval_chain.json").read_text())["seed"] == 1003
+    assert rep["overrides"] == ["seed=3", "baseline=true"] and rep["preset"] == "smoke"
+    for s in ("grasp_lift", "insert", "stir"):
+        assert rep["stages"][s]["final"]["episodes"] == 8 and rep["stages"][s]["final"]["seed"] == 803
+    assert 0 <= rep["chain"]["success"] <= 1 and rep["offline"]["cql"]["episodes"] == 8
+    assert rep["wall_s_total"] > 0 and rep["provenance"]["git_commit"]
     for name in ("report.md", "curves_grasp_lift.png", "curves_insert.png", "curves_stir.png", "cql_losses.png",
                  "banks/insert_start.npz", "banks/stir_start.npz", "dataset/data/main_data.hdf5",
                  "offline/cql/policy.pt", "offline/bc/policy.pt", "train/stir/policy.pt"):
@@ -38,7 +51,7 @@ def test_smoke_run_produces_every_artifact_and_resumes(tmp_path, monkeypatch, ca
     for name in ("3_train_stir", "7_eval_cql"):
         (out / "steps" / f"{name}.json").unlink()
     (out / "report.md").unlink()
-    assert main(["run", "--preset", "smoke", "--out", str(out)]) == 0
+    assert main(["run", "--preset", "smoke", "--out", str(out), "--seed", "3", "--with-baseline"]) == 0
     again = capsys.readouterr().err
     assert "[1_train_grasp_lift] done earlier (cached)" in again and "[4_collect] done earlier (cached)" in again
     assert "[3_train_stir] ..." in again and "[7_eval_cql] ..." in again
@@ -72,3 +85,34 @@ def test_stage_policies_folder_without_policies_is_a_clear_error(tmp_path):
     from mixline.pipeline import Pipeline, RunRecipe
     with pytest.raises(ConfigError, match="no <stage>/policy_checkpoint.pt"):
         Pipeline(RunRecipe(stage_policies=str(tmp_path)), tmp_path / "run").run()
+
+
+def test_partial_stage_policies_train_the_missing_stages(tmp_path, monkeypatch, capsys):
+    """Only stage 1 given: its banks are made from the given policy, stages 2 and 3 are trained."""
+    monkeypatch.chdir(tmp_path)
+    small = [x for kv in ("collect_episodes=4", "eval_episodes=4", "bank_episodes=8", "video=false")
+             for x in ("--set", kv)]
+    first = tmp_path / "first"
+    assert main(["run", "--preset", "smoke", "--out", str(first), *small]) == 0
+    given = tmp_path / "given"
+    given.mkdir()
+    (given / "grasp_lift").symlink_to(first / "train" / "grasp_lift")
+    out = tmp_path / "second"
+    capsys.readouterr()
+    assert main(["run", "--preset", "smoke", "--out", str(out), "--stage-policies", str(given), *small]) == 0
+    steps = set(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["steps"])
+    assert {"1_bank_for_insert", "2_train_insert", "3_train_stir"} <= steps and "1_eval_grasp_lift" not in steps
+    assert json.loads((out / "steps" / "1_train_grasp_lift.json").read_text())["stop"] == "given"
+    assert (out / "train" / "insert" / "policy_checkpoint.pt").is_file() and not (out / "train" / "grasp_lift").exists()
+
+
+def test_run_set_overrides_reach_recipe_training_and_offline():
+    from mixline.config import ConfigError
+    from mixline.pipeline import RunRecipe, with_overrides
+    r = with_overrides(RunRecipe(), ["collect_episodes=32", "train.ppo.lr=1e-4", "offline.run.updates=50"])
+    assert r.collect_episodes == 32 and r.offline_sets == ("run.updates=50",)
+    assert all(r.train_sets[s] == ["ppo.lr=1e-4"] for s in ("grasp_lift", "insert", "stir"))
+    with pytest.raises(ConfigError, match="collect_episode"):
+        with_overrides(RunRecipe(), ["collect_episode=3"])
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        with_overrides(RunRecipe(), ["nonsense"])

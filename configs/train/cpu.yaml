@@ -26,9 +26,15 @@ tasks:
     ppo: {credit: per_arm}
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true, state_bank_fraction: 0.5}
     wait: {phases: []}
-  # Stages 2 and 3 keep their objects in hand (the latch) and give each arm its own credit.
-  coffee/insert: {ppo: {credit: per_arm}, env: {<<: *coffee_env, auto_hold: true}, wait: {phases: []}}
-  coffee/stir: {ppo: {credit: per_arm}, env: {<<: *coffee_env, auto_hold: true}, wait: {phases: []}}
+  # Stages 2 and 3 keep their objects in hand (the latch) and give each arm its own credit; they
+  # are selected and stopped on held-out start states (run.eval_bank: the recipe builds it from the
+  # previous stage's policy on a seed of its own; `mixline train --bank-from expert` from the expert).
+  coffee/insert: &later_stage
+    run: {eval_every: 50, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
+    ppo: {credit: per_arm}
+    env: {<<: *coffee_env, auto_hold: true}
+    wait: {phases: []}
+  coffee/stir: *later_stage
   # The whole task with stage 1's env settings, so (d) learns the same task the chained stage
   # policies, the dataset and the offline policies are evaluated on.
   coffee/full:

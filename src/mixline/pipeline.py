@@ -49,14 +49,23 @@ class RunRecipe:
     offline_preset: str = "cpu"
     offline_sets: tuple = ()
     eval_episodes: int = 256
-    eval_seed: int = 1000
+    eval_seed: int = -1  # whole-task evaluations (-1: derived from `seed`, see `seeds()`)
     eval_episode_length: int = 0  # whole-task episode length for collect and evaluations (0 = the task's)
-    baseline: bool = True  # (d) PPO on coffee/full from scratch with the stages' env-step budget
+    baseline: bool = False  # (d) PPO on coffee/full from scratch with the stages' env-step budget (opt-in)
     video: bool = True
-    seed: int = 0
+    seed: int = 0  # drives every step; each step's own seed is derived from it (`seeds()`)
     # Folder with trained stage policies (<dir>/<stage>/policy_checkpoint.pt or a run folder per stage,
     # e.g. the shipped `checkpoints`): those stages are taken as given instead of trained.
     stage_policies: str = ""
+
+    def seeds(self) -> dict[str, int]:
+        """Every seed of the run, derived from `seed` (recorded in report.json). Training of each
+        stage and the offline learners use `seed` itself; evaluations held out during training
+        derive theirs inside training (run.seed + 100003)."""
+        s = self.seed
+        return {"train": s, "bank": s + 500, "heldout_bank": s + 600, "expert_bank": s + 700,
+                "collect": s + 1, "offline": s, "stage_eval": s + 800,
+                "eval": self.eval_seed if self.eval_seed >= 0 else s + 1000}
 
     @classmethod
     def load(cls, preset: str) -> RunRecipe:
@@ -68,6 +77,31 @@ class RunRecipe:
         if "offline_sets" in data:
             data["offline_sets"] = tuple(data["offline_sets"])
         return apply_overrides(cls(), data, where="run preset")
+
+
+def with_overrides(recipe: RunRecipe, items: list[str]) -> RunRecipe:
+    """`recipe` with `--set` items applied: KEY=VALUE sets a recipe key (e.g. collect_episodes=128);
+    train.SECTION.KEY=VALUE is passed to every stage's training (e.g. train.ppo.lr=1e-4);
+    offline.SECTION.KEY=VALUE to the offline learners (e.g. offline.run.updates=2000)."""
+    import dataclasses
+    train, offline, plain = [], [], {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set expects KEY=VALUE, got '{item}'")
+        if key.startswith("train."):
+            train.append(f"{key[len('train.'):]}={value}")
+        elif key.startswith("offline."):
+            offline.append(f"{key[len('offline.'):]}={value}")
+        else:
+            plain[key] = yaml.safe_load(value)
+    out = apply_overrides(recipe, plain, where="--set") if plain else recipe
+    if train:
+        sets = {s: [*out.train_sets.get(s, []), *train] for s in STAGES}
+        out = dataclasses.replace(out, train_sets={**out.train_sets, **sets})
+    if offline:
+        out = dataclasses.replace(out, offline_sets=(*out.offline_sets, *offline))
+    return out
 
 
 def _cli(argv: list[str], interruptible: bool = False) -> dict:
@@ -89,8 +123,9 @@ def _cli(argv: list[str], interruptible: bool = False) -> dict:
 
 
 class Pipeline:
-    def __init__(self, recipe: RunRecipe, out, log=print):
+    def __init__(self, recipe: RunRecipe, out, log=print, preset: str = "", overrides: tuple = ()):
         self.r, self.out, self.log = recipe, Path(out), log
+        self.preset, self.overrides = preset, tuple(overrides)  # for report.json
         self.steps_dir = self.out / "steps"
         self.results: dict[str, dict] = {}
 
@@ -117,20 +152,29 @@ class Pipeline:
         return _cli(["train", "--task", task, "--preset", self.r.train_preset, "--run-dir", str(run_dir),
                      "--quiet", "--set", f"run.seed={self.r.seed}", *sets, *extra])
 
-    def _bank(self, stage: str, policy_dir: Path, bank: Path) -> dict:
+    def _bank(self, stage: str, policy_dir: Path, bank: Path, seed: int, expert_seed: int) -> dict:
+        """The next stage's start bank: success end states of `stage`'s policy on `seed`."""
         from mixline.control.expert import build_bank
         res = _cli(["eval", str(policy_dir), "--episodes", str(self.r.bank_episodes), "--num-envs",
-                    str(self.r.num_envs), "--seed", str(self.r.seed + 500), "--save-bank", str(bank), "--json",
+                    str(self.r.num_envs), "--seed", str(seed), "--save-bank", str(bank), "--json",
                     "--quiet"] + (["--state-bank", str(self._banks.get(stage))] if stage in self._banks else []))
         rows = res.get("saved_bank", {}).get("rows", 0)
-        out = {"stage": stage, "policy_success_rate": res["success_rate"], "policy_rows": rows, "source": "policy"}
+        out = {"stage": stage, "policy_success_rate": res["success_rate"], "policy_rows": rows, "source": "policy",
+               "seed": seed}
         if rows < self.r.min_bank_rows:
             self.log(f"[bank after {stage}] the policy gave {rows} success states (< {self.r.min_bank_rows}): "
                      "building the bank with the scripted expert")
-            build_bank(stage, bank, self.r.bank_episodes, self.r.num_envs, self.r.seed + 700)
+            build_bank(stage, bank, self.r.bank_episodes, self.r.num_envs, expert_seed)
             out["source"] = "expert (fallback)"
         out["path"] = str(bank)
         return out
+
+    def _eval_stage(self, stage: str, policy_dir: Path, seed: int) -> dict:
+        """A stage policy alone: stage 1 from home starts, stages 2 and 3 from their held-out bank."""
+        bank = ["--state-bank", str(self._heldout[stage])] if stage in self._heldout else []
+        res = _cli(["eval", str(policy_dir), "--episodes", str(self.r.eval_episodes), "--num-envs", str(self.r.num_envs),
+                    "--seed", str(seed), "--json", "--quiet", *bank])
+        return {**res, "seed": seed}
 
     def given_policies(self) -> dict[str, Path]:
         """Stage -> policy checkpoint of the stages taken from `stage_policies`."""
@@ -158,24 +202,36 @@ class Pipeline:
     def run(self) -> dict:
         r, out = self.r, self.out
         self._banks: dict[str, Path] = {}
+        self._heldout: dict[str, Path] = {}  # held-out start states of stages 2 and 3 (their evaluations)
         given = self.given_policies()
+        seeds = r.seeds()
+        self.log(f"seeds: {seeds}")
         train_dirs = {s: given.get(s, out / "train" / s) for s in STAGES}
         for k, stage in enumerate(STAGES):
             if stage in given:
                 self.step(f"{k + 1}_train_{stage}", lambda s=stage: self._given(s, given[s]))
-                continue
-            extra = ["--set", f"env.state_bank={self._banks[stage]}"] if stage in self._banks else []
-            self.step(f"{k + 1}_train_{stage}", lambda s=stage, e=extra: self._train(f"coffee/{s}", train_dirs[s], e))
-            if k + 1 < len(STAGES) and STAGES[k + 1] not in given:
+            else:
+                extra = []
+                if stage in self._banks:
+                    extra = ["--set", f"env.state_bank={self._banks[stage]}",
+                             "--set", f"run.eval_bank={self._heldout[stage]}"]
+                self.step(f"{k + 1}_train_{stage}", lambda s=stage, e=extra: self._train(f"coffee/{s}", train_dirs[s], e))
+            if stage not in given:  # the stage's own figure: 256 fresh episodes on a seed no step used
+                self.step(f"{k + 1}_eval_{stage}", lambda s=stage: self._eval_stage(s, train_dirs[s], seeds["stage_eval"]))
+            if k + 1 < len(STAGES) and STAGES[k + 1] not in given:  # the next stage is trained: its banks
                 nxt = STAGES[k + 1]
                 bank = out / "banks" / f"{nxt}_start.npz"
-                res = self.step(f"{k + 1}_bank_for_{nxt}", lambda s=stage, b=bank: self._bank(s, train_dirs[s], b))
-                self._banks[nxt] = Path(res["path"])
+                held = out / "banks" / f"{nxt}_heldout.npz"
+                res = self.step(f"{k + 1}_bank_for_{nxt}", lambda s=stage, b=bank: self._bank(
+                    s, train_dirs[s], b, seeds["bank"], seeds["expert_bank"]))
+                hres = self.step(f"{k + 1}_heldout_bank_for_{nxt}", lambda s=stage, b=held: self._bank(
+                    s, train_dirs[s], b, seeds["heldout_bank"], seeds["expert_bank"] + 1))
+                self._banks[nxt], self._heldout[nxt] = Path(res["path"]), Path(hres["path"])
         dataset = out / "dataset"
         pols = [x for s in STAGES for x in ("--policy", f"{s}={train_dirs[s]}")]
         self.step("4_collect", lambda: _cli(
             ["collect", "--source", r.collect_source, *pols, "--expert-fraction", str(r.expert_fraction),
-             "--episodes", str(r.collect_episodes), "--num-envs", str(r.num_envs), "--seed", str(r.seed + 1),
+             "--episodes", str(r.collect_episodes), "--num-envs", str(r.num_envs), "--seed", str(seeds["collect"]),
              "--out", str(dataset), "--overwrite", "--json", "--quiet", *self._full_len(),
              *(["--set", "env.observe_stage=true"] if r.observe_stage else [])]))
         for algo in ("cql", "bc"):
@@ -184,7 +240,7 @@ class Pipeline:
             argv = (["offline", "--run-dir", str(run_dir), "--resume", "--quiet"]
                     if (run_dir / "checkpoints" / "latest.pt").exists() else
                     ["offline", "--dataset", str(dataset), "--algo", algo, "--preset", r.offline_preset,
-                     "--run-dir", str(run_dir), "--quiet", "--set", f"run.seed={r.seed}", *sets])
+                     "--run-dir", str(run_dir), "--quiet", "--set", f"run.seed={seeds['offline']}", *sets])
             self.step(f"5_offline_{algo}", lambda a=argv: _cli(a))
         if r.baseline:
             budget = sum(self.results[f"{k + 1}_train_{s}"]["env_steps"] for k, s in enumerate(STAGES))
@@ -200,13 +256,14 @@ class Pipeline:
         for name, path in evals.items():
             self.step(f"7_eval_{name}", lambda p=path: _cli(
                 ["eval", str(p), "--task", "coffee/full", "--episodes", str(r.eval_episodes), "--num-envs",
-                 str(r.num_envs), "--seed", str(r.eval_seed), "--json", "--quiet", *self._full_len()]))
+                 str(r.num_envs), "--seed", str(seeds["eval"]), "--json", "--quiet", *self._full_len()]))
         self.step("7_eval_chain", lambda: self._eval_chain(train_dirs))
         if r.video:
             self.step("8_video", self._video)
-        from mixline.report.run_report import write_report
+        from mixline.report.run_report import write_report, write_report_json
         report = write_report(self)
-        return {"out": str(out), "report": str(report), "steps": sorted(self.results)}
+        report_json = write_report_json(self)
+        return {"out": str(out), "report": str(report), "report_json": str(report_json), "steps": sorted(self.results)}
 
     def _eval_chain(self, train_dirs: dict) -> dict:
         """(c) the stage policies chained with oracle switching on coffee/full."""
@@ -222,14 +279,14 @@ class Pipeline:
         env_kw = {k: v for k, v in loaded["grasp_lift"].env.items() if k not in STAGE_ONLY_KEYS}
         if self.r.eval_episode_length:
             env_kw["episode_length"] = self.r.eval_episode_length
-        env = make_env("coffee/full", num_envs=self.r.num_envs, seed=self.r.eval_seed, terminate_on_success=True,
-                       **env_kw)
+        seed = self.r.seeds()["eval"]
+        env = make_env("coffee/full", num_envs=self.r.num_envs, seed=seed, terminate_on_success=True, **env_kw)
         try:
             chain = StageChain(env, [loaded[s].actor(env) for s in STAGES])
             res = summarize(run_episodes(env, chain, self.r.eval_episodes), "full")
         finally:
             env.close()
-        return {**res, "seed": self.r.eval_seed, "policies": {s: str(p) for s, p in train_dirs.items()}}
+        return {**res, "seed": seed, "policies": {s: str(p) for s, p in train_dirs.items()}}
 
     def _full_len(self) -> list[str]:
         n = self.r.eval_episode_length
@@ -239,7 +296,7 @@ class Pipeline:
         path = self.out / "whole_task_cql.mp4"
         try:
             _cli(["eval", str(self.out / "offline" / "cql"), "--task", "coffee/full", "--episodes", "1",
-                  "--num-envs", "1", "--seed", str(self.r.eval_seed), "--video", str(path), "--json", "--quiet",
+                  "--num-envs", "1", "--seed", str(self.r.seeds()["eval"]), "--video", str(path), "--json", "--quiet",
                   *self._full_len()])
         except Exception as e:  # no offscreen GL on this machine: the report says so
             return {"video": None, "error": f"{type(e).__name__}: {e}"}

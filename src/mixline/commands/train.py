@@ -81,6 +81,25 @@ def _with_expert_bank(cfg, run_dir: Path, episodes: int | None, log, near_every:
     return TrainConfig.from_dict(d)
 
 
+def _with_heldout_bank(cfg, run_dir: Path, args, log):
+    """insert/stir evaluated during training: `cfg` with run.eval_bank, held-out start states built
+    by the scripted expert on a seed of their own (with --bank-from expert), else a clear error."""
+    from mixline.control.expert import build_bank
+    from mixline.train.config import TrainConfig
+    from mixline.train.heldout import eval_seed
+    if args.bank_from != "expert":
+        raise ConfigError(f"{cfg.task} is evaluated on held-out start states every run.eval_every iterations: "
+                          "pass --set run.eval_bank=FILE (start states the training bank does not hold), "
+                          "--bank-from expert, or --set run.eval_every=0")
+    bank = run_dir / "heldout_bank.npz"
+    episodes = max(64, cfg.run.eval_episodes)
+    log(f"building the held-out start bank with the scripted expert -> {bank}")
+    build_bank(STAGE_CHAIN[cfg.task], bank, episodes, min(64, episodes), eval_seed(cfg.run), log)
+    d = cfg.to_dict()
+    d["run"] = {**d["run"], "eval_bank": str(bank)}
+    return TrainConfig.from_dict(d)
+
+
 def run(args) -> int:
     import torch
 
@@ -127,6 +146,8 @@ def run(args) -> int:
         along = cfg.task == "coffee/grasp_lift" and cfg.env.get("state_bank_fraction", 1.0) < 1
         if (args.bank_from == "expert" or along) and not cfg.env.get("state_bank"):
             cfg = _with_expert_bank(cfg, run_dir, args.bank_episodes, log, args.bank_near_every or None)
+        if cfg.run.eval_every and cfg.task in STAGE_CHAIN and not cfg.run.eval_bank:
+            cfg = _with_heldout_bank(cfg, run_dir, args, log)
 
     runner = OnPolicyRunner(cfg, run_dir, log=log)
     if ckpt is not None:

@@ -67,7 +67,7 @@ def write_report(pipe) -> Path:
     lines += ["", "## Dataset", "", f"{c.get('episodes')} episodes, {c.get('transitions')} transitions from "
               f"`{r.collect_source}`; success {100 * c.get('success_rate', 0):.1f}%, stage reached "
               f"{c.get('stage_reached_counts')}; `{c.get('dataset')}`", "",
-              f"## Whole task (coffee/full, {r.eval_episodes} episodes, seed {r.eval_seed})", "",
+              f"## Whole task (coffee/full, {r.eval_episodes} episodes, seed {r.seeds()['eval']})", "",
               "| | policy | success (95% CI) | stage success | mean length | mean return |", "|---|---|---|---|---|---|",
               _row("(a)", "CQL on the collected dataset", res.get("7_eval_cql")),
               _row("(b)", "BC on the same data", res.get("7_eval_bc")),
@@ -81,4 +81,43 @@ def write_report(pipe) -> Path:
               f"Video: not rendered ({v.get('error', 'disabled')})"]
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def _success(r: dict | None) -> dict | None:
+    if not r:
+        return None
+    return {"success": r["success_rate"], "success_ci95": r["success_ci95"], "episodes": r["episodes"],
+            "seed": r.get("seed")}
+
+
+def write_report_json(pipe) -> Path:
+    """report.json beside report.md: the run's figures, seeds, overrides and provenance."""
+    import dataclasses
+
+    from mixline.train.provenance import current
+    res, r = pipe.results, pipe.r
+    stages = {}
+    for k, s in enumerate(("grasp_lift", "insert", "stir")):
+        t = res.get(f"{k + 1}_train_{s}", {})
+        stages[s] = {"seed": r.seeds()["train"], "given": t.get("given"), "iterations": t.get("iterations"),
+                     "env_steps": t.get("env_steps"), "wall_s": t.get("wall_clock_s"), "stop": t.get("stop"),
+                     "heldout_best": t.get("heldout_best"), "selected_iteration": t.get("selected_iteration"),
+                     "final": _success(res.get(f"{k + 1}_eval_{s}")), "retries": t.get("retries", 0)}
+    c = res.get("4_collect", {})
+    offline = {}
+    for algo in ("cql", "bc"):
+        o = res.get(f"5_offline_{algo}", {})
+        offline[algo] = {"algorithm": algo, "updates": o.get("updates"), "wall_s": o.get("wall_clock_s"),
+                         **(_success(res.get(f"7_eval_{algo}")) or {})}
+    out = {"preset": pipe.preset, "overrides": list(pipe.overrides), "recipe": dataclasses.asdict(r),
+           "seeds": r.seeds(), "stages": stages,
+           "collection": {"episodes": c.get("episodes"), "transitions": c.get("transitions"),
+                          "success": c.get("success_rate")},
+           "offline": offline, "chain": _success(res.get("7_eval_chain")),
+           "baseline_ppo_full": _success(res.get("7_eval_ppo_full")),
+           "wall_s_total": round(sum(float(v.get("step_wall_s", 0.0)) for v in res.values()), 1),
+           "provenance": current()}
+    path = pipe.out / "report.json"
+    atomic_write_text(path, json.dumps(out, indent=1, default=str) + "\n")
     return path
