@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 from mixline.cli import main
 
@@ -116,3 +117,59 @@ def test_run_set_overrides_reach_recipe_training_and_offline():
         with_overrides(RunRecipe(), ["collect_episode=3"])
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         with_overrides(RunRecipe(), ["nonsense"])
+
+
+def _scripted_training(monkeypatch, heldout: list):
+    """Pipeline._train replaced by a script of held-out results, one per attempt; returns its calls."""
+    from mixline.pipeline import Pipeline
+    calls, results = [], iter(heldout)
+
+    def fake(self, task, run_dir, extra, seed=None):
+        calls.append({"run_dir": run_dir, "extra": list(extra), "seed": seed})
+        return {"stop": "max_minutes", "iterations": 10, "env_steps": 100, "wall_clock_s": 1.0,
+                "heldout_best": next(results)}
+    monkeypatch.setattr(Pipeline, "_train", fake)
+    return calls
+
+
+def test_a_stalled_stage_is_retried_from_its_best_policy_with_a_fresh_seed(tmp_path, monkeypatch):
+    from mixline.pipeline import Pipeline, RunRecipe
+    calls = _scripted_training(monkeypatch, [0.5, 0.7, 0.93])
+    pipe = Pipeline(RunRecipe(seed=4, stage_target=0.9, stage_retries=2), tmp_path, log=lambda m: None)
+    res = pipe._train_stage("grasp_lift", tmp_path / "train" / "grasp_lift", [])
+    assert res["retries"] == 2 and res["heldout_best"] == 0.93
+    assert res["run_dir"] == str(tmp_path / "train" / "grasp_lift-retry2")
+    assert [c["seed"] for c in calls] == [None, 10_004, 20_004]  # the first: the recipe's own seed
+    assert calls[1]["extra"][-2:] == ["--init-from", str(tmp_path / "train" / "grasp_lift" / "policy_checkpoint.pt")]
+    assert calls[2]["extra"][-1] == str(tmp_path / "train" / "grasp_lift-retry1" / "policy_checkpoint.pt")
+    assert [a["heldout_best"] for a in res["attempts"]] == [0.5, 0.7, 0.93]
+
+
+def test_a_stage_that_stays_below_target_stops_the_recipe_with_a_message(tmp_path, monkeypatch):
+    from mixline.pipeline import Pipeline, RunRecipe, StageFailed
+    _scripted_training(monkeypatch, [0.5, 0.6])
+    pipe = Pipeline(RunRecipe(stage_target=0.9, stage_retries=1), tmp_path, log=lambda m: None)
+    with pytest.raises(StageFailed, match=r"stage insert: held-out success 0.600 is below stage_target 0.9 after 1 "
+                                          r"retries"):
+        pipe._train_stage("insert", tmp_path / "train" / "insert", [])
+    calls = _scripted_training(monkeypatch, [0.95])  # at the target: no retry
+    assert Pipeline(RunRecipe(), tmp_path, log=lambda m: None)._train_stage(
+        "stir", tmp_path / "train" / "stir", [])["retries"] == 0 and len(calls) == 1
+
+
+def test_init_from_starts_training_from_the_given_policy(tmp_path, capsys):
+    from mixline.train import checkpoint
+    small = [x for kv in ("run.num_envs=4", "ppo.horizon=8", "run.max_iterations=1", "wait=off")
+             for x in ("--set", kv)]
+    a = tmp_path / "a"
+    assert main(["train", "--task", "coffee/grasp_lift", "--preset", "smoke", "--run-dir", str(a), "--quiet", *small]) == 0
+    b = tmp_path / "b"
+    assert main(["train", "--task", "coffee/grasp_lift", "--preset", "smoke", "--run-dir", str(b), "--quiet", *small,
+                 "--set", "ppo.lr=1e-12", "--set", "ppo.lr_schedule=fixed", "--set", "run.seed=9", "--init-from", str(a / "policy_checkpoint.pt")]) == 0
+    src, got = checkpoint.load(a / "policy_checkpoint.pt", policy_ok=True), checkpoint.load(b / "checkpoints" / "latest.pt")
+    weights = [k for k in src["model"] if "norm" not in k]
+    assert weights and all(torch.allclose(src["model"][k], got["model"][k], atol=1e-6) for k in weights)
+    capsys.readouterr()
+    assert main(["train", "--task", "coffee/full", "--preset", "smoke", "--run-dir", str(tmp_path / "c"), "--quiet",
+                 *small, "--init-from", str(a / "policy_checkpoint.pt")]) == 2  # another task's policy: refused
+    assert "holds a coffee/grasp_lift policy, not coffee/full" in capsys.readouterr().err

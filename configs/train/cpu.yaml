@@ -21,8 +21,9 @@ tasks:
     # in 2 of 3 (within 3.4M steps; docs/RESULTS.md). Success rates and the
     # stop rule count home starts only.
     # The policy is selected, and the run stopped, by a held-out evaluation (64 home starts on a seed
-    # of its own every 50 iterations; 95% twice in a row), not by the rolling training success.
-    run: {eval_every: 50, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
+    # of its own every 100 iterations (~50 s of training; an evaluation of time-outs costs ~7 s), 95%
+    # twice in a row), not by the rolling training success.
+    run: {eval_every: 100, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
     ppo: {credit: per_arm}
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true, state_bank_fraction: 0.5}
     wait: {phases: []}
@@ -30,7 +31,7 @@ tasks:
   # are selected and stopped on held-out start states (run.eval_bank: the recipe builds it from the
   # previous stage's policy on a seed of its own; `mixline train --bank-from expert` from the expert).
   coffee/insert: &later_stage
-    run: {eval_every: 50, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
+    run: {eval_every: 100, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
     ppo: {credit: per_arm}
     env: {<<: *coffee_env, auto_hold: true}
     wait: {phases: []}

@@ -34,6 +34,10 @@ RUN_PRESETS = Path(__file__).resolve().parents[2] / "configs" / "run"
 STAGES = ("grasp_lift", "insert", "stir")
 
 
+class StageFailed(ConfigError):
+    """A stage stayed below its held-out target after its retries (the run stops, resumable)."""
+
+
 @dataclass(frozen=True)
 class RunRecipe:
     train_preset: str = "cpu"  # configs/train preset for the stages and the PPO-on-full baseline
@@ -53,6 +57,11 @@ class RunRecipe:
     eval_episode_length: int = 0  # whole-task episode length for collect and evaluations (0 = the task's)
     baseline: bool = False  # (d) PPO on coffee/full from scratch with the stages' env-step budget (opt-in)
     video: bool = True
+    # A stage whose held-out success stays below stage_target at its budget is continued from its best
+    # checkpoint with a fresh seed, at most stage_retries times; then the run stops with a message.
+    # (Stages trained without held-out evaluation, e.g. the smoke preset, are taken as they end.)
+    stage_target: float = 0.9
+    stage_retries: int = 2
     seed: int = 0  # drives every step; each step's own seed is derived from it (`seeds()`)
     # Folder with trained stage policies (<dir>/<stage>/policy_checkpoint.pt or a run folder per stage,
     # e.g. the shipped `checkpoints`): those stages are taken as given instead of trained.
@@ -145,12 +154,43 @@ class Pipeline:
         self.log(f"[{name}] finished in {res['step_wall_s']:.0f} s")
         return res
 
-    def _train(self, task: str, run_dir: Path, extra: list[str]) -> dict:
+    def _train(self, task: str, run_dir: Path, extra: list[str], seed: int | None = None) -> dict:
         if (run_dir / "checkpoints" / "latest.pt").exists():  # cut off earlier: continue it
             return _cli(["train", "--run-dir", str(run_dir), "--resume", "--quiet"])
         sets = [x for kv in self.r.train_sets.get(task.split("/")[-1], []) for x in ("--set", kv)]
         return _cli(["train", "--task", task, "--preset", self.r.train_preset, "--run-dir", str(run_dir),
-                     "--quiet", "--set", f"run.seed={self.r.seed}", *sets, *extra])
+                     "--quiet", "--set", f"run.seed={self.r.seed if seed is None else seed}", *sets, *extra])
+
+    def _train_stage(self, stage: str, run_dir: Path, extra: list[str]) -> dict:
+        """A stage trained to its held-out target: a stalled run is continued from the best policy so
+        far with a fresh seed (`stage_retries` times at most); a stage that still falls short stops
+        the recipe (rerunning the command continues where it stopped)."""
+        r, task = self.r, f"coffee/{stage}"
+        attempts = [{**self._train(task, run_dir, extra), "run_dir": str(run_dir)}]
+
+        def held(a: dict) -> float | None:
+            return a.get("heldout_best")
+
+        def best() -> dict:
+            return max(attempts, key=lambda a: held(a) or 0.0)
+
+        while held(best()) is not None and held(best()) < r.stage_target and len(attempts) <= r.stage_retries:
+            k = len(attempts)
+            src = Path(best()["run_dir"]) / "policy_checkpoint.pt"
+            retry_dir = run_dir.with_name(f"{stage}-retry{k}")
+            self.log(f"[{stage}] held-out success {held(best()):.3f} < {r.stage_target}: retry {k} of "
+                     f"{r.stage_retries} from {src}, seed {r.seed + 10_000 * k}")
+            res = self._train(task, retry_dir, [*extra, "--init-from", str(src)], seed=r.seed + 10_000 * k)
+            attempts.append({**res, "run_dir": str(retry_dir), "init_from": str(src)})
+        chosen = best()
+        if held(chosen) is not None and held(chosen) < r.stage_target:
+            raise StageFailed(f"stage {stage}: held-out success {held(chosen):.3f} is below stage_target "
+                              f"{r.stage_target} after {len(attempts) - 1} retries (runs: "
+                              f"{', '.join(a['run_dir'] for a in attempts)}); nothing later was built. Rerun the "
+                              "same command to continue, or raise stage_retries / lower stage_target with --set")
+        return {**chosen, "retries": len(attempts) - 1,
+                "attempts": [{k: a.get(k) for k in ("run_dir", "stop", "iterations", "env_steps", "wall_clock_s",
+                                                     "heldout_best", "init_from")} for a in attempts]}
 
     def _bank(self, stage: str, policy_dir: Path, bank: Path, seed: int, expert_seed: int) -> dict:
         """The next stage's start bank: success end states of `stage`'s policy on `seed`."""
@@ -215,7 +255,8 @@ class Pipeline:
                 if stage in self._banks:
                     extra = ["--set", f"env.state_bank={self._banks[stage]}",
                              "--set", f"run.eval_bank={self._heldout[stage]}"]
-                self.step(f"{k + 1}_train_{stage}", lambda s=stage, e=extra: self._train(f"coffee/{s}", train_dirs[s], e))
+                res = self.step(f"{k + 1}_train_{stage}", lambda s=stage, e=extra: self._train_stage(s, train_dirs[s], e))
+                train_dirs[stage] = Path(res.get("run_dir", train_dirs[stage]))  # the attempt that was selected
             if stage not in given:  # the stage's own figure: 256 fresh episodes on a seed no step used
                 self.step(f"{k + 1}_eval_{stage}", lambda s=stage: self._eval_stage(s, train_dirs[s], seeds["stage_eval"]))
             if k + 1 < len(STAGES) and STAGES[k + 1] not in given:  # the next stage is trained: its banks
@@ -243,7 +284,8 @@ class Pipeline:
                      "--run-dir", str(run_dir), "--quiet", "--set", f"run.seed={seeds['offline']}", *sets])
             self.step(f"5_offline_{algo}", lambda a=argv: _cli(a))
         if r.baseline:
-            budget = sum(self.results[f"{k + 1}_train_{s}"]["env_steps"] for k, s in enumerate(STAGES))
+            budget = sum(a["env_steps"] for k, s in enumerate(STAGES)  # every attempt of every stage
+                         for a in self.results[f"{k + 1}_train_{s}"].get("attempts", [self.results[f"{k + 1}_train_{s}"]]))
             from mixline.train.config import make_config
             full = make_config("coffee/full", r.train_preset)
             iters = max(1, math.ceil(budget / (full.run.num_envs * full.ppo.horizon)))

@@ -43,6 +43,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--bank-near-every", type=int, default=TRAJECTORY_BANK_NEAR_EVERY,
                    help="grasp_lift: keep every N-th state of the expert's final approach (an arm within 6 cm "
                         "of its grasp site, not yet holding) in the bank, the other states every 4th; 0: every 4th too")
+    p.add_argument("--init-from", default=None, metavar="CKPT",
+                   help="start from this checkpoint's policy and value weights (and normalizers), everything else "
+                        "new: seed, optimizer, envs, budget (how the recipe retries a stalled stage)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -149,7 +152,15 @@ def run(args) -> int:
         if cfg.run.eval_every and cfg.task in STAGE_CHAIN and not cfg.run.eval_bank:
             cfg = _with_heldout_bank(cfg, run_dir, args, log)
 
+    init = None
+    if args.init_from and ckpt is None:
+        init = checkpoint.load(args.init_from, policy_ok=True)
+        if init.get("task") != cfg.task:
+            raise ConfigError(f"--init-from {args.init_from} holds a {init.get('task')} policy, not {cfg.task}")
     runner = OnPolicyRunner(cfg, run_dir, log=log)
+    if init is not None:
+        runner.model.load_state_dict(init["model"])
+        log(f"initialized from {args.init_from} (iteration {init['iteration']})")
     if ckpt is not None:
         runner.load_state_dict(ckpt)
         if distributed.rank() > 0:  # the checkpoint holds rank 0's envs: the others start new episodes

@@ -103,7 +103,8 @@ def write_report_json(pipe) -> Path:
         stages[s] = {"seed": r.seeds()["train"], "given": t.get("given"), "iterations": t.get("iterations"),
                      "env_steps": t.get("env_steps"), "wall_s": t.get("wall_clock_s"), "stop": t.get("stop"),
                      "heldout_best": t.get("heldout_best"), "selected_iteration": t.get("selected_iteration"),
-                     "final": _success(res.get(f"{k + 1}_eval_{s}")), "retries": t.get("retries", 0)}
+                     "final": _success(res.get(f"{k + 1}_eval_{s}")), "retries": t.get("retries", 0),
+                     "attempts": t.get("attempts", [])}
     c = res.get("4_collect", {})
     offline = {}
     for algo in ("cql", "bc"):
