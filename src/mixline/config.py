@@ -4,10 +4,18 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import typing
+from pathlib import Path
 
 
 class ConfigError(ValueError):
     """A user-facing configuration mistake; the CLI prints it on one line without a traceback."""
+
+
+def preset_dir(kind: str) -> Path:
+    """The folder of the shipped presets of `kind` (train, offline, run): package data of mixline,
+    found wherever the package is installed (a wheel, an editable checkout)."""
+    from importlib.resources import files
+    return Path(str(files("mixline").joinpath("configs", kind)))
 
 
 def _coerce(name: str, value, typ):

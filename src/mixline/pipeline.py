@@ -6,7 +6,7 @@ Every step writes its result to `<out>/steps/<name>.json` when it completes; a s
 exists is skipped, so an interrupted run resumes at the step it was in (a training step that was
 cut off continues from its last checkpoint with --resume). The steps call the same commands a user
 would (`mixline train/eval/collect/offline`), with the arguments of a run preset
-(configs/run/<preset>.yaml).
+(mixline/configs/run/<preset>.yaml).
 
 With `stage_policies` (e.g. the shipped `checkpoints/`), the stages found there are taken as given
 and not trained; the rest of the recipe is unchanged.
@@ -27,10 +27,10 @@ from pathlib import Path
 
 import yaml
 
-from mixline.config import ConfigError, apply_overrides
+from mixline.config import ConfigError, apply_overrides, preset_dir
 from mixline.data.atomic import atomic_write_text
 
-RUN_PRESETS = Path(__file__).resolve().parents[2] / "configs" / "run"
+RUN_PRESETS = preset_dir("run")
 STAGES = ("grasp_lift", "insert", "stir")
 
 
@@ -40,7 +40,7 @@ class StageFailed(ConfigError):
 
 @dataclass(frozen=True)
 class RunRecipe:
-    train_preset: str = "cpu"  # configs/train preset for the stages and the PPO-on-full baseline
+    train_preset: str = "cpu"  # mixline/configs/train preset for the stages and the PPO-on-full baseline
     train_sets: dict = field(default_factory=dict)  # per stage: extra --set items
     bank_episodes: int = 256  # evaluation episodes whose success states form the next stage's bank
     min_bank_rows: int = 16

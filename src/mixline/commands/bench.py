@@ -76,7 +76,7 @@ def add_parser(subparsers) -> None:
         description="Times CQL and BC updates with an offline preset's networks and batch size on synthetic "
                     "74-observation / 18-action transitions, at each torch thread count (medians of repeats).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    c.add_argument("--preset", default="cpu", help="configs/offline preset")
+    c.add_argument("--preset", default="cpu", help="mixline/configs/offline preset")
     c.add_argument("--set", dest="sets", action="append", default=[], metavar="cql.KEY=VALUE")
     c.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts")
     c.add_argument("--seconds", type=float, default=5.0, help="timed seconds per measurement")

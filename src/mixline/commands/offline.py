@@ -20,7 +20,7 @@ def add_parser(subparsers) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--dataset", default=None, help="dataset folder (from mixline collect)")
     p.add_argument("--algo", choices=("cql", "bc"), default="cql")
-    p.add_argument("--preset", default="cpu", help="configs/offline/<preset>.yaml or a YAML path")
+    p.add_argument("--preset", default="cpu", help="mixline/configs/offline/<preset>.yaml or a YAML path")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config key (sections run, cql)")
     p.add_argument("--run-dir", default=None, help="default: runs/offline/<algo>-<preset>-s<seed>")

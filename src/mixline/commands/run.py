@@ -17,7 +17,7 @@ def add_parser(subparsers) -> None:
                     "Each step's result is cached in the output folder: run the same command again to "
                     "resume an interrupted run.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--preset", default="cpu", help="configs/run/<preset>.yaml (smoke, cpu, gpu) or a YAML path")
+    p.add_argument("--preset", default="cpu", help="mixline/configs/run/<preset>.yaml (smoke, cpu, gpu) or a YAML path")
     p.add_argument("--out", default=None, help="output folder (default: runs/mixline-<preset>)")
     p.add_argument("--stage-policies", default=None, metavar="DIR",
                    help="take the stage policies found in DIR/<stage>/ (e.g. the shipped checkpoints) instead of "

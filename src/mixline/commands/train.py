@@ -19,7 +19,7 @@ TRAJECTORY_BANK_NEAR_EVERY = 1
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "train", help="train a policy with PPO (+ wait training)",
-        description="Trains PPO on a task. The preset (configs/train/<preset>.yaml) sets env count, horizon, "
+        description="Trains PPO on a task. The preset (mixline/configs/train/<preset>.yaml) sets env count, horizon, "
                     "minibatches, wait phases and budgets; --set section.key=value overrides any key "
                     "(sections run, ppo, wait, env; 'wait=off' switches wait training off). Writes "
                     "RUN_DIR/{config.json,history.jsonl,tb/,checkpoints/latest.pt,policy.pt}; --resume continues "

@@ -1,6 +1,6 @@
 """Training configuration: `run`, `ppo`, `wait` and `env` sections, YAML presets, `--set` overrides.
 
-Presets live in configs/train/<preset>.yaml: a `defaults` block and optional per-task blocks under
+Presets live in mixline/configs/train/<preset>.yaml: a `defaults` block and optional per-task blocks under
 `tasks:` that override it. Every key is overridable from the command line as `section.key=value`
 (values parsed as YAML, so `ppo.hidden=[128,64]` works); `wait=off` is short for `wait.mode=off`.
 """
@@ -14,9 +14,9 @@ import yaml
 
 from mixline.algos.ppo import PPOConfig
 from mixline.algos.wait import WaitConfig, WaitPhase
-from mixline.config import ConfigError, apply_overrides, require
+from mixline.config import ConfigError, apply_overrides, preset_dir, require
 
-PRESET_DIR = Path(__file__).resolve().parents[3] / "configs" / "train"
+PRESET_DIR = preset_dir("train")
 SECTIONS = ("run", "ppo", "wait", "env")
 
 

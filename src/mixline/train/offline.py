@@ -1,6 +1,6 @@
 """Offline training (CQL on SAC, or behaviour cloning) from a Minari dataset.
 
-`OfflineConfig` has a `run` and a `cql` section with YAML presets in configs/offline/ and `--set`
+`OfflineConfig` has a `run` and a `cql` section with YAML presets in mixline/configs/offline/ and `--set`
 overrides, like `TrainConfig`. `OfflineRunner` loads the dataset's flat view once into tensors,
 sets the observation normalizer from the dataset's statistics, draws minibatches from its own
 generator, logs fixed metric names to history.jsonl and TensorBoard, and writes atomic checkpoints
@@ -24,12 +24,12 @@ import torch
 
 from mixline import distributed
 from mixline.algos.cql import CQL, CQLConfig
-from mixline.config import ConfigError, apply_overrides, require
+from mixline.config import ConfigError, apply_overrides, preset_dir, require
 from mixline.train import checkpoint
-from mixline.train.config import PRESET_DIR, load_preset, merge_sections, parse_sets
+from mixline.train.config import load_preset, merge_sections, parse_sets
 from mixline.train.runlog import RunLog, stop_on_signals
 
-OFFLINE_PRESETS = PRESET_DIR.parent / "offline"
+OFFLINE_PRESETS = preset_dir("offline")
 SECTIONS = ("run", "cql")
 FORMAT = "mixline-offline-v2"  # v2: the critics as one batched ensemble
 BATCH_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
