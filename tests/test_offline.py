@@ -303,3 +303,69 @@ def test_shipped_whole_task_policy_solves_the_full_task(capsys):
     r = json.loads(capsys.readouterr().out)
     assert r["policy_kind"] == "offline" and r["env_config"]["observe_stage"] is True
     assert r["successes"] >= 6, f"shipped whole-task policy solved only {r['successes']}/8"
+
+
+def test_expectile_loss_weighs_targets_above_and_below():
+    from mixline.algos.iql import expectile_loss
+    diff = torch.tensor([2.0, -2.0])  # target above the estimate, target below
+    assert float(expectile_loss(diff, 0.7)) == pytest.approx((0.7 * 4 + 0.3 * 4) / 2)
+    assert float(expectile_loss(torch.tensor([1.0]), 0.9)) == pytest.approx(0.9)
+    assert float(expectile_loss(torch.tensor([-1.0]), 0.9)) == pytest.approx(0.1)
+    # the minimiser of E[loss(x - v)] over v is the τ-expectile: above the mean for τ > 0.5
+    x = torch.tensor([0.0, 0.0, 0.0, 1.0])
+    v = torch.zeros((), requires_grad=True)
+    opt = torch.optim.SGD([v], lr=0.5)
+    for _ in range(500):
+        opt.zero_grad()
+        expectile_loss(x - v, 0.9).backward()
+        opt.step()
+    assert float(v.detach()) == pytest.approx(0.75, abs=1e-3)  # 0.9·(1 − v) = 3·0.1·v
+
+
+def _bandit(n: int = 2048, seed: int = 0):
+    """One-step episodes, one state: dataset actions uniform in [-1, 1]², reward −|a − (0.5, 0.5)|²:
+    copying the data's average action (≈ 0) is far from the best action (0.5, 0.5)."""
+    g = torch.Generator().manual_seed(seed)
+    act = torch.rand((n, 2), generator=g) * 2 - 1
+    obs = torch.ones((n, 3))
+    return {"observations": obs, "actions": act, "rewards": -((act - 0.5) ** 2).sum(-1),
+            "next_observations": obs, "terminals": torch.ones(n, dtype=torch.bool)}
+
+
+def test_iql_prefers_the_better_actions_of_imperfect_data_where_bc_copies_their_average():
+    from mixline.algos.cql import CQLConfig, make_offline_algo
+    data = _bandit()
+    torch.manual_seed(0)
+    out = {}
+    for algo in ("iql", "bc"):
+        cfg = CQLConfig(algo=algo, hidden=(32, 32), batch_size=256, actor_lr=3e-3, critic_lr=3e-3, reward_scale=1.0,
+                        beta=3.0, expectile=0.9)
+        learner = make_offline_algo(cfg, 3, 2)
+        learner.actor.obs_norm.update(data["observations"])
+        g = torch.Generator().manual_seed(1)
+        for _ in range(1500):
+            idx = torch.randint(len(data["actions"]), (cfg.batch_size,), generator=g)
+            stats = learner.update({k: v[idx] for k, v in data.items()})
+        out[algo], out[f"{algo}_stats"] = learner.actor(data["observations"][:1])[0], stats
+    best = torch.tensor([0.5, 0.5])
+    assert float((out["bc"] - best).norm()) > 0.5  # BC: the data's average action, near 0
+    assert float((out["iql"] - best).norm()) < 0.25  # IQL: close to the best action in the data
+    stats = out["iql_stats"]
+    assert {"loss/value", "iql/v_mean", "iql/weight_mean", "q/data_mean"} <= set(stats) and all(
+        torch.isfinite(v) for v in stats.values())
+
+
+def test_offline_cli_trains_iql_and_its_policy_evaluates_like_cqls(tmp_path, capsys):
+    from mixline.cli import main
+    from mixline.train.offline import load_offline_policy
+    ds = _dataset(tmp_path / "ds")
+    run = tmp_path / "iql"
+    assert main(["offline", "--dataset", str(ds), "--algo", "iql", "--preset", "smoke", "--run-dir", str(run),
+                 "--quiet", "--set", "run.updates=40"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["algo"] == "iql" and res["updates"] == 40 and (run / "policy.pt").is_file()
+    actor, cfg, ckpt = load_offline_policy(run)
+    assert cfg.cql.algo == "iql" and "value" in ckpt["algo"]
+    assert actor(torch.zeros(4, 3)).shape == (4, 2)
+    assert main(["offline", "--run-dir", str(run), "--resume", "--quiet", "--set", "run.updates=60"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["updates"] == 60

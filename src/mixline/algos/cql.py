@@ -131,6 +131,17 @@ class QEnsemble(nn.Module):
         return out.view(self.n, *actions.shape[:-1])
 
 
+def gradient_step(opt, loss: torch.Tensor, params, max_grad_norm: float = 0.0) -> None:
+    """One optimizer step on `loss` (gradients averaged over torchrun ranks, optionally clipped)."""
+    params = list(params)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    distributed.average_gradients(params)  # torchrun: data-parallel over dataset shards
+    if max_grad_norm > 0:
+        nn.utils.clip_grad_norm_(params, max_grad_norm)
+    opt.step()
+
+
 def conservative_gap(q_sampled: torch.Tensor, log_density: torch.Tensor, q_data: torch.Tensor,
                      temperature: float) -> torch.Tensor:
     """CQL(H)'s importance-sampled regularizer per critic: mean over states of
@@ -142,7 +153,7 @@ def conservative_gap(q_sampled: torch.Tensor, log_density: torch.Tensor, q_data:
 
 @dataclass(frozen=True)
 class CQLConfig:
-    algo: Literal["cql", "bc"] = "cql"
+    algo: Literal["cql", "bc", "iql"] = "cql"  # iql: mixline.algos.iql, with the keys below
     hidden: tuple[int, ...] = (256, 128, 64)  # REFERENCE §2 (SAC)
     actor_hidden: tuple[int, ...] = ()  # the actor's own sizes; () = `hidden` (the critics keep `hidden`)
     num_critics: int = 2
@@ -171,6 +182,10 @@ class CQLConfig:
     backup: Literal["sample", "mean"] = "sample"
     reward_scale: float = 0.01  # as PPO's: coffee/full pays up to ~70 per step (stage offsets)
     max_grad_norm: float = 0.0  # 0 = no clipping
+    # IQL (algo: iql): V's expectile, the advantage weights' inverse temperature and their clip
+    expectile: float = 0.7
+    beta: float = 3.0
+    max_weight: float = 100.0
 
     def validate(self) -> None:
         require(self.num_critics >= 2, f"config key 'cql.num_critics' must be >= 2, got {self.num_critics}")
@@ -182,6 +197,9 @@ class CQLConfig:
         require(0 < self.gamma <= 1, f"config key 'cql.gamma' must be in (0, 1], got {self.gamma}")
         require(0 < self.tau <= 1, f"config key 'cql.tau' must be in (0, 1], got {self.tau}")
         require(self.bc_steps >= 0, f"config key 'cql.bc_steps' must be >= 0, got {self.bc_steps}")
+        require(0 < self.expectile < 1, f"config key 'cql.expectile' must be in (0, 1), got {self.expectile}")
+        require(self.beta >= 0 and self.max_weight > 0,
+                f"config keys 'cql.beta' must be >= 0 and 'cql.max_weight' > 0, got {self.beta}, {self.max_weight}")
         require(self.bc_weight >= 0, f"config key 'cql.bc_weight' must be >= 0, got {self.bc_weight}")
         require(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
                 f"config key 'cql.hidden' must be a non-empty list of positive sizes, got {self.hidden}")
@@ -259,13 +277,7 @@ class CQL:
         return ps + ([self.log_alpha, self.log_alpha_prime] if self.cfg.algo == "cql" else [])
 
     def _step(self, opt, loss, params) -> None:
-        params = list(params)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        distributed.average_gradients(params)  # torchrun: data-parallel over dataset shards
-        if self.cfg.max_grad_norm > 0:
-            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
-        opt.step()
+        gradient_step(opt, loss, params, self.cfg.max_grad_norm)
 
     def update(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         self.steps += 1
@@ -330,3 +342,11 @@ class CQL:
                  "cql/alpha_prime": alpha_prime, "sac/alpha": alpha, "q/data_mean": q_data[0].mean(),
                  "q/target_mean": target.mean(), "sac/entropy": -logp.mean()}
         return {k: v.detach() for k, v in stats.items()}
+
+
+def make_offline_algo(cfg: CQLConfig, obs_dim: int, action_dim: int):
+    """The learner `cfg.algo` names: CQL (or its BC mode) or IQL, all with the same interface."""
+    if cfg.algo == "iql":
+        from mixline.algos.iql import IQL
+        return IQL(cfg, obs_dim, action_dim)
+    return CQL(cfg, obs_dim, action_dim)

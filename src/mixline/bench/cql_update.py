@@ -13,7 +13,7 @@ import time
 
 import torch
 
-from mixline.algos.cql import CQL
+from mixline.algos.cql import make_offline_algo
 from mixline.bench.env_throughput import machine_info
 from mixline.train.offline import make_offline_config
 
@@ -33,7 +33,7 @@ def time_updates(cql_cfg, threads: int, seconds: float, warmup: int, repeats: in
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     data = synthetic_data(16 * cql_cfg.batch_size, seed)
-    algo = CQL(cql_cfg, OBS_DIM, ACTION_DIM)
+    algo = make_offline_algo(cql_cfg, OBS_DIM, ACTION_DIM)
     algo.actor.obs_norm.update(data["observations"])
     g = torch.Generator().manual_seed(seed + 1)
 

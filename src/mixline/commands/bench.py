@@ -82,7 +82,7 @@ def add_parser(subparsers) -> None:
     c.add_argument("--seconds", type=float, default=5.0, help="timed seconds per measurement")
     c.add_argument("--warmup", type=int, default=5, help="untimed updates first")
     c.add_argument("--repeats", type=int, default=3)
-    c.add_argument("--algos", default="cql,bc", help="comma-separated: cql, bc")
+    c.add_argument("--algos", default="cql,bc", help="comma-separated: cql, iql, bc")
     c.add_argument("--json", action="store_true")
     c.add_argument("--out", default=None)
     c.add_argument("--quiet", action="store_true")
@@ -168,8 +168,8 @@ def _run_ppo(args, log) -> int:
 
 def _run_cql(args, log) -> int:
     algos = tuple(a.strip() for a in args.algos.split(",") if a.strip())
-    if not algos or set(algos) - {"cql", "bc"}:
-        raise ConfigError(f"--algos takes cql and/or bc, got {args.algos!r}")
+    if not algos or set(algos) - {"cql", "iql", "bc"}:
+        raise ConfigError(f"--algos takes cql, iql and/or bc, got {args.algos!r}")
     if args.seconds <= 0 or args.repeats < 1 or args.warmup < 0 or any(t < 1 for t in args.threads):
         raise ConfigError("--seconds must be > 0, --repeats and --threads >= 1, --warmup >= 0")
     from mixline.bench.cql_update import format_table, run_benchmark

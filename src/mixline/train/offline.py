@@ -1,4 +1,4 @@
-"""Offline training (CQL on SAC, or behaviour cloning) from a Minari dataset.
+"""Offline training (CQL on SAC, IQL, or behaviour cloning) from a Minari dataset.
 
 `OfflineConfig` has a `run` and a `cql` section with YAML presets in mixline/configs/offline/ and `--set`
 overrides, like `TrainConfig`. `OfflineRunner` loads the dataset's flat view once into tensors,
@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from mixline import distributed
-from mixline.algos.cql import CQL, CQLConfig
+from mixline.algos.cql import CQLConfig, make_offline_algo
 from mixline.config import ConfigError, apply_overrides, preset_dir, require
 from mixline.train import checkpoint
 from mixline.train.config import load_preset, merge_sections, parse_sets
@@ -101,7 +101,7 @@ class OfflineRunner:
             raise ConfigError(f"dataset {cfg.dataset} has {self.size} transitions; need at least 2")
         self.obs_dim, self.action_dim = self.data["observations"].shape[1], self.data["actions"].shape[1]
         torch.manual_seed(cfg.run.seed)
-        self.algo = CQL(cfg.cql, self.obs_dim, self.action_dim)
+        self.algo = make_offline_algo(cfg.cql, self.obs_dim, self.action_dim)
         self.algo.actor.obs_norm.update(self.data["observations"])  # dataset statistics, fixed from here
         rank, k = distributed.rank(), distributed.world_size()
         distributed.broadcast_tensors(self.algo.parameters())

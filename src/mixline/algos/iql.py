@@ -1,0 +1,121 @@
+"""Implicit Q-learning (IQL, Kostrikov et al. 2021) for offline datasets, beside CQL with the same
+interface (`update`, `state_dict`, `actor`, `parameters`) and the same networks: read top to bottom.
+
+- Value V(s): an MLP on the normalized observation, fitted by expectile regression (`expectile` τ)
+  to min_k Q'_k(s, a) of the target critics at the dataset's actions: an upper expectile of the
+  returns the data's own actions reach, without ever querying an action the data do not hold.
+- Critics: the twin Q ensemble of CQL (`QEnsemble`), fitted to r + γ(1 − terminal)·V(s'), with
+  Polyak-averaged targets (time-outs are not terminals).
+- Policy extraction by advantage-weighted regression: the actor maximises
+  exp(β·(Q'(s, a) − V(s))), clipped at `max_weight`, times log π(a | s) of the dataset action. π is a
+  Gaussian around the actor's deterministic action tanh(mean) (CORL's form; the squashed density
+  would be dominated by dataset actions at ±1), so the exported policy is the same module as CQL's.
+- `update` returns detached 0-dim tensors (no host read per update), as CQL's does.
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+
+from mixline.algos.cql import CQLConfig, QEnsemble, TanhGaussianActor, gradient_step
+from mixline.algos.networks import mlp
+from mixline.algos.normalizer import RunningNorm
+
+
+def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+    """Mean of |τ − 1(diff < 0)|·diff²: τ weighs targets above the estimate, 1 − τ those below."""
+    weight = torch.where(diff < 0, 1.0 - expectile, expectile)
+    return (weight * diff**2).mean()
+
+
+class ValueNet(torch.nn.Module):
+    def __init__(self, obs_dim: int, hidden: list[int], activation: str, obs_norm: RunningNorm):
+        super().__init__()
+        self.obs_norm = obs_norm  # the actor's (dataset statistics, fixed)
+        self.net = mlp([obs_dim, *hidden], activation, 1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(self.obs_norm(obs)).squeeze(-1)
+
+
+class IQL:
+    """Networks, optimizers and the update. `update(batch)` takes a dict of (B, ...) tensors:
+    observations, actions, rewards, next_observations, terminals."""
+
+    def __init__(self, cfg: CQLConfig, obs_dim: int, action_dim: int):
+        self.cfg, self.action_dim = cfg, action_dim
+        h = list(cfg.hidden)
+        self.actor = TanhGaussianActor(obs_dim, action_dim, cfg.actor_layers, cfg.activation)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic = QEnsemble(obs_dim, action_dim, h, cfg.activation, self.actor.obs_norm, cfg.num_critics)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.critic_target.obs_norm = self.actor.obs_norm  # one normalizer for all networks
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.value = ValueNet(obs_dim, h, cfg.activation, self.actor.obs_norm)
+        self.value_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.critic_lr)
+        self.steps = 0
+
+    # -- state ------------------------------------------------------------------------------
+    def modules(self) -> dict:
+        return {"actor": self.actor, "actor_opt": self.actor_opt, "critic": self.critic,
+                "critic_target": self.critic_target, "critic_opt": self.critic_opt, "value": self.value,
+                "value_opt": self.value_opt}
+
+    def state_dict(self) -> dict:
+        return {**{k: m.state_dict() for k, m in self.modules().items()}, "steps": self.steps}
+
+    def load_state_dict(self, d: dict) -> None:
+        for k, m in self.modules().items():
+            m.load_state_dict(d[k])
+        self.steps = int(d["steps"])
+
+    def parameters(self) -> list[torch.Tensor]:
+        """Every learned tensor (networks and target networks): what ranks must agree on."""
+        mods = (self.actor, self.critic, self.critic_target, self.value)
+        return [t for m in mods for t in list(m.parameters()) + list(m.buffers())]
+
+    # -- losses -----------------------------------------------------------------------------
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """log N(actions; tanh(mean(obs)), std(obs)) summed over action dims."""
+        mu, log_std = self.actor._dist(obs)
+        z = (actions - torch.tanh(mu)) * torch.exp(-log_std)
+        return (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def _step(self, opt, loss, params) -> None:
+        gradient_step(opt, loss, params, self.cfg.max_grad_norm)
+
+    def update(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        self.steps += 1
+        cfg = self.cfg
+        obs, act, nxt = b["observations"], b["actions"], b["next_observations"]
+        reward = b["rewards"] * cfg.reward_scale
+        with torch.no_grad():
+            q_target = self.critic_target(obs, act).min(0).values  # (B,)
+
+        # value: the τ-expectile of the target critics at the data's actions
+        v = self.value(obs)
+        value_loss = expectile_loss(q_target - v, cfg.expectile)
+        self._step(self.value_opt, value_loss, self.value.parameters())
+
+        # critics: one-step backup through V(s'), never through an action the data do not hold
+        with torch.no_grad():
+            target = reward + cfg.gamma * (1.0 - b["terminals"].float()) * self.value(nxt)
+        q_data = self.critic(obs, act)  # (E, B)
+        bellman = 0.5 * ((q_data - target) ** 2).mean(1).sum()
+        self._step(self.critic_opt, bellman, self.critic.parameters())
+
+        # policy: advantage-weighted regression on the dataset actions
+        adv = q_target - v.detach()
+        weight = torch.exp(cfg.beta * adv).clamp(max=cfg.max_weight)
+        actor_loss = -(weight * self.log_prob(obs, act)).mean()
+        self._step(self.actor_opt, actor_loss, self.actor.parameters())
+
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
+        stats = {"loss/actor": actor_loss, "loss/bellman": bellman, "loss/value": value_loss,
+                 "q/data_mean": q_data[0].mean(), "q/target_mean": target.mean(), "iql/v_mean": v.mean(),
+                 "iql/advantage_mean": adv.mean(), "iql/weight_mean": weight.mean(),
+                 "iql/weight_clipped": (weight >= cfg.max_weight).float().mean()}
+        return {k: v.detach() for k, v in stats.items()}
