@@ -89,4 +89,4 @@ def test_bench_cql_reports_updates_and_flops(capsys):
 
 def test_bench_cql_refuses_unknown_algos(capsys):
     assert main(["bench", "cql", "--algos", "sac"]) == 2
-    assert "--algos takes cql and/or bc" in capsys.readouterr().err
+    assert "--algos takes cql, cql_bc, iql and/or bc" in capsys.readouterr().err

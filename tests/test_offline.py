@@ -254,13 +254,14 @@ def test_both_backups_train_and_a_bad_one_is_refused(backup):
 
 
 def test_bc_weight_holds_the_actor_on_the_datas_actions():
-    """The reward ignores the action, so only the BC term ties the policy to the data: with it the
-    actor reproduces the data's actions, without it (same start, same batches) it does not."""
+    """The reward ignores the action, so only the BC term ties the policy to the data: with it
+    (CQL+BC) the actor reproduces the data's actions; CQL (same start, same batches, the same
+    bc_weight set) has no BC term and does not."""
     b = _batch()
     errs = {}
-    for w in (0.0, 10.0):
+    for w, algo_name in ((0.0, "cql"), (10.0, "cql_bc")):
         torch.manual_seed(0)
-        algo = CQL(CQLConfig(hidden=(32, 32), num_actions=2, actor_lr=3e-3, bc_weight=w), 3, 2)
+        algo = CQL(CQLConfig(algo=algo_name, hidden=(32, 32), num_actions=2, actor_lr=3e-3, bc_weight=10.0), 3, 2)
         algo.actor.obs_norm.update(b["observations"])
         for _ in range(300):
             algo.update(b)

@@ -19,8 +19,8 @@ def test_smoke_run_produces_every_artifact_and_resumes(tmp_path, monkeypatch, ca
     steps = json.loads(first.out.strip().splitlines()[-1])["steps"]
     expected = {"1_train_grasp_lift", "1_eval_grasp_lift", "1_bank_for_insert", "1_heldout_bank_for_insert",
                 "2_train_insert", "2_eval_insert", "2_bank_for_stir", "2_heldout_bank_for_stir", "3_train_stir",
-                "3_eval_stir", "4_collect", "5_offline_cql", "5_offline_bc", "6_train_ppo_full", "7_eval_cql",
-                "7_eval_bc", "7_eval_ppo_full", "7_eval_chain", "8_video"}
+                "3_eval_stir", "4_collect", "5_offline_cql_bc", "5_offline_iql", "5_offline_bc", "6_train_ppo_full",
+                "7_eval_cql_bc", "7_eval_iql", "7_eval_bc", "7_eval_ppo_full", "7_eval_chain", "8_video"}
     assert set(steps) == expected
     # one seed drives every step, each derived from it and recorded
     rep = json.loads((out / "report.json").read_text())
@@ -32,30 +32,32 @@ def test_smoke_run_produces_every_artifact_and_resumes(tmp_path, monkeypatch, ca
     assert rep["overrides"] == ["seed=3", "baseline=true"] and rep["preset"] == "smoke"
     for s in ("grasp_lift", "insert", "stir"):
         assert rep["stages"][s]["final"]["episodes"] == 8 and rep["stages"][s]["final"]["seed"] == 803
-    assert 0 <= rep["chain"]["success"] <= 1 and rep["offline"]["cql"]["episodes"] == 8
+    assert 0 <= rep["chain"]["success"] <= 1 and rep["offline"]["iql"]["episodes"] == 8
+    assert rep["offline"]["cql_bc"]["algorithm"] == "CQL+BC (CQL with a BC term)"
     assert rep["wall_s_total"] > 0 and rep["provenance"]["git_commit"]
-    for name in ("report.md", "curves_grasp_lift.png", "curves_insert.png", "curves_stir.png", "cql_losses.png",
+    for name in ("report.md", "curves_grasp_lift.png", "curves_insert.png", "curves_stir.png", "cql_bc_losses.png",
                  "banks/insert_start.npz", "banks/stir_start.npz", "dataset/data/main_data.hdf5",
-                 "offline/cql/policy.pt", "offline/bc/policy.pt", "train/stir/policy.pt"):
+                 "offline/cql_bc/policy.pt", "offline/iql/policy.pt", "offline/bc/policy.pt", "train/stir/policy.pt"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     report = (out / "report.md").read_text()
-    for part in ("(a)", "(b)", "(c)", "(d)", "CQL on the collected dataset", "cql_losses.png"):
+    for part in ("(a1)", "(a2)", "(b)", "(c)", "(d)", "CQL+BC (CQL with a BC term) on the collected dataset",
+                 "IQL on the collected dataset", "cql_bc_losses.png"):
         assert part in report, part
-    for name in ("7_eval_cql", "7_eval_chain", "7_eval_ppo_full"):
+    for name in ("7_eval_cql_bc", "7_eval_iql", "7_eval_chain", "7_eval_ppo_full"):
         r = json.loads((out / "steps" / f"{name}.json").read_text())
         assert r["episodes"] == 8 and set(r["stage_success"]) == {"grasp_lift", "insert", "stir"}
     # the preset's observe_stage: the dataset and the offline policies see the stage (77 entries)
-    assert json.loads((out / "steps" / "7_eval_cql.json").read_text())["env_config"]["observe_stage"] is True
+    assert json.loads((out / "steps" / "7_eval_iql.json").read_text())["env_config"]["observe_stage"] is True
     budget = json.loads((out / "steps" / "6_train_ppo_full.json").read_text())
     assert budget["env_steps"] >= budget["env_step_budget"]  # same env-step budget as the three stages
     # An interrupted run: the stir stage's result and the evaluations are gone, its checkpoint stays.
-    for name in ("3_train_stir", "7_eval_cql"):
+    for name in ("3_train_stir", "7_eval_cql_bc"):
         (out / "steps" / f"{name}.json").unlink()
     (out / "report.md").unlink()
     assert main(["run", "--preset", "smoke", "--out", str(out), "--seed", "3", "--with-baseline"]) == 0
     again = capsys.readouterr().err
     assert "[1_train_grasp_lift] done earlier (cached)" in again and "[4_collect] done earlier (cached)" in again
-    assert "[3_train_stir] ..." in again and "[7_eval_cql] ..." in again
+    assert "[3_train_stir] ..." in again and "[7_eval_cql_bc] ..." in again
     assert (out / "report.md").is_file()
 
 

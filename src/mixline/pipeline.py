@@ -52,6 +52,9 @@ class RunRecipe:
     num_envs: int = 64
     offline_preset: str = "cpu"
     offline_sets: tuple = ()
+    # offline learners of the dataset, each evaluated on the whole task: CQL with a BC term (CQL+BC),
+    # IQL, and BC, the baseline an offline-RL policy must beat
+    offline_algos: tuple = ("cql_bc", "iql", "bc")
     eval_episodes: int = 256
     eval_seed: int = -1  # whole-task evaluations (-1: derived from `seed`, see `seeds()`)
     eval_episode_length: int = 0  # whole-task episode length for collect and evaluations (0 = the task's)
@@ -83,8 +86,9 @@ class RunRecipe:
             known = sorted(p.stem for p in RUN_PRESETS.glob("*.yaml"))
             raise ConfigError(f"unknown run preset '{preset}' (no file {path}; known: {known})")
         data = yaml.safe_load(path.read_text()) or {}
-        if "offline_sets" in data:
-            data["offline_sets"] = tuple(data["offline_sets"])
+        for key in ("offline_sets", "offline_algos"):
+            if key in data:
+                data[key] = tuple(data[key])
         return apply_overrides(cls(), data, where="run preset")
 
 
@@ -275,7 +279,7 @@ class Pipeline:
              "--episodes", str(r.collect_episodes), "--num-envs", str(r.num_envs), "--seed", str(seeds["collect"]),
              "--out", str(dataset), "--overwrite", "--json", "--quiet", *self._full_len(),
              *(["--set", "env.observe_stage=true"] if r.observe_stage else [])]))
-        for algo in ("cql", "bc"):
+        for algo in r.offline_algos:
             run_dir = out / "offline" / algo
             sets = [x for kv in r.offline_sets for x in ("--set", kv)]
             argv = (["offline", "--run-dir", str(run_dir), "--resume", "--quiet"]
@@ -292,7 +296,7 @@ class Pipeline:
             self.step("6_train_ppo_full", lambda: {**self._train(
                 "coffee/full", out / "train" / "full_ppo", ["--set", f"run.max_iterations={iters}"]),
                 "env_step_budget": budget})
-        evals = {"cql": out / "offline" / "cql", "bc": out / "offline" / "bc"}
+        evals = {algo: out / "offline" / algo for algo in r.offline_algos}
         if r.baseline:
             evals["ppo_full"] = out / "train" / "full_ppo"
         for name, path in evals.items():
@@ -335,9 +339,11 @@ class Pipeline:
         return ["--set", f"env.episode_length={n}"] if n else []
 
     def _video(self) -> dict:
-        path = self.out / "whole_task_cql.mp4"
+        """The first offline-RL policy of the recipe (not BC) on one whole-task episode."""
+        algo = next((a for a in self.r.offline_algos if a != "bc"), self.r.offline_algos[0])
+        path = self.out / f"whole_task_{algo}.mp4"
         try:
-            _cli(["eval", str(self.out / "offline" / "cql"), "--task", "coffee/full", "--episodes", "1",
+            _cli(["eval", str(self.out / "offline" / algo), "--task", "coffee/full", "--episodes", "1",
                   "--num-envs", "1", "--seed", str(self.r.seeds()["eval"]), "--video", str(path), "--json", "--quiet",
                   *self._full_len()])
         except Exception as e:  # no offscreen GL on this machine: the report says so

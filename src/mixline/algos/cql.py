@@ -1,4 +1,4 @@
-"""Conservative Q-learning on SAC (CQL(H), Kumar et al. 2020), and behaviour cloning, for offline
+"""Conservative Q-learning on SAC (CQL(H), Kumar et al. 2020), CQL+BC, and behaviour cloning, for offline
 datasets. Read top to bottom: networks, config, one update.
 
 - Actor: tanh-squashed Gaussian, log-std clamped to [-5, 2], with the observation normalizer
@@ -14,8 +14,9 @@ datasets. Read top to bottom: networks, config, one update.
 - SAC entropy temperature α learned toward target entropy −action_dim.
 - `bc_steps`: the first updates train the actor to reproduce the dataset actions (warm start): the
   mean by squared error, the spread by the data's likelihood with the mean held fixed.
-- After it the actor minimises (α·log π − min Q)/mean|Q|, plus `bc_weight` × the squared-error BC
-  term when set (TD3+BC's normalisation, so the weight does not depend on the reward scale).
+- After it the actor minimises (α·log π − min Q)/mean|Q| (`algo: cql`), plus `bc_weight` × the
+  squared-error BC term with `algo: cql_bc` (TD3+BC's normalisation, so the weight does not depend
+  on the reward scale): a policy with that term is reported as CQL+BC, not CQL.
 - Behaviour cloning (`algo: bc`): the same actor, its deterministic action tanh(mean) fitted to the
   dataset actions by squared error (CORL's and d3rlpy's default BC).
 - `update` returns detached 0-dim tensors: no host-device sync per update; the runner reads them
@@ -153,7 +154,9 @@ def conservative_gap(q_sampled: torch.Tensor, log_density: torch.Tensor, q_data:
 
 @dataclass(frozen=True)
 class CQLConfig:
-    algo: Literal["cql", "bc", "iql"] = "cql"  # iql: mixline.algos.iql, with the keys below
+    # cql: CQL(H), no BC term after the warm start; cql_bc: CQL with `bc_weight` × the BC term in the
+    # actor loss (reported as CQL+BC); bc: behaviour cloning; iql: mixline.algos.iql (keys below)
+    algo: Literal["cql", "cql_bc", "bc", "iql"] = "cql"
     hidden: tuple[int, ...] = (256, 128, 64)  # REFERENCE §2 (SAC)
     actor_hidden: tuple[int, ...] = ()  # the actor's own sizes; () = `hidden` (the critics keep `hidden`)
     num_critics: int = 2
@@ -172,10 +175,10 @@ class CQLConfig:
     target_gap: float = 5.0
     alpha_prime_lr: float = 3e-4
     bc_steps: int = 0  # actor warm start by behaviour cloning
-    # after the warm start: actor loss (α·log π − Q)/mean|Q| + bc_weight·bc_loss (TD3+BC's form;
-    # 0 = CQL's actor loss, whose scale Adam ignores anyway). Keeps the policy on the data's actions,
-    # where narrow data leave CQL's importance-sampled term blind (docs/RESULTS.md)
-    bc_weight: float = 0.0
+    # cql_bc after the warm start: actor loss (α·log π − Q)/mean|Q| + bc_weight·bc_loss (TD3+BC's
+    # form). Keeps the policy on the data's actions, where narrow data leave CQL's importance-sampled
+    # term blind (docs/notebook/2026-12-17-and-before.md); algo cql has no such term
+    bc_weight: float = 1.0
     # a' of the Bellman target: a sample of π(s') (CQL's), or π's deterministic action (see
     # docs/RESULTS.md: on data from deterministic policies the CQL term pushes sampled actions down
     # and the sampled backup then drags Q down with them)
@@ -235,7 +238,7 @@ class CQL:
     # -- state ------------------------------------------------------------------------------
     def modules(self) -> dict:
         out = {"actor": self.actor, "actor_opt": self.actor_opt}
-        if self.cfg.algo == "cql":
+        if self.cfg.algo != "bc":
             out.update({"critic": self.critic, "critic_target": self.critic_target, "critic_opt": self.critic_opt,
                         "alpha_opt": self.alpha_opt, "alpha_prime_opt": self.alpha_prime_opt})
         return out
@@ -243,7 +246,7 @@ class CQL:
     def state_dict(self) -> dict:
         d = {k: m.state_dict() for k, m in self.modules().items()}
         d["steps"] = self.steps
-        if self.cfg.algo == "cql":
+        if self.cfg.algo != "bc":
             d["log_alpha"], d["log_alpha_prime"] = self.log_alpha.detach().clone(), self.log_alpha_prime.detach().clone()
         return d
 
@@ -251,7 +254,7 @@ class CQL:
         for k, m in self.modules().items():
             m.load_state_dict(d[k])
         self.steps = int(d["steps"])
-        if self.cfg.algo == "cql":
+        if self.cfg.algo != "bc":
             with torch.no_grad():
                 self.log_alpha.copy_(d["log_alpha"])
                 self.log_alpha_prime.copy_(d["log_alpha_prime"])
@@ -272,9 +275,9 @@ class CQL:
 
     def parameters(self) -> list[torch.Tensor]:
         """Every learned tensor (networks, target networks, temperatures): what ranks must agree on."""
-        mods = [self.actor] + ([self.critic, self.critic_target] if self.cfg.algo == "cql" else [])
+        mods = [self.actor] + ([self.critic, self.critic_target] if self.cfg.algo != "bc" else [])
         ps = [t for m in mods for t in list(m.parameters()) + list(m.buffers())]
-        return ps + ([self.log_alpha, self.log_alpha_prime] if self.cfg.algo == "cql" else [])
+        return ps + ([self.log_alpha, self.log_alpha_prime] if self.cfg.algo != "bc" else [])
 
     def _step(self, opt, loss, params) -> None:
         gradient_step(opt, loss, params, self.cfg.max_grad_norm)
@@ -299,7 +302,7 @@ class CQL:
         else:
             q_pi = self.critic(obs, pi).min(0).values
             actor_loss = (alpha * logp - q_pi).mean() / q_pi.abs().mean().detach().clamp_min(1e-3)
-            if cfg.bc_weight > 0:
+            if cfg.algo == "cql_bc":
                 actor_loss = actor_loss + cfg.bc_weight * self.bc_loss(obs, act, dist)
         self._step(self.actor_opt, actor_loss, self.actor.parameters())
         if self.steps > cfg.bc_steps:  # the warm start has no entropy term: α waits for it

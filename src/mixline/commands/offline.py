@@ -19,8 +19,9 @@ def add_parser(subparsers) -> None:
                     "Observations are normalized by the dataset's statistics inside the policy.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--dataset", default=None, help="dataset folder (from mixline collect)")
-    p.add_argument("--algo", choices=("cql", "iql", "bc"), default="cql",
-                   help="cql: CQL(H) on SAC; iql: implicit Q-learning; bc: behaviour cloning")
+    p.add_argument("--algo", choices=("cql", "cql_bc", "iql", "bc"), default="cql",
+                   help="cql: CQL(H) on SAC; cql_bc: CQL with a BC term (CQL+BC); iql: implicit Q-learning; "
+                        "bc: behaviour cloning")
     p.add_argument("--preset", default="cpu", help="mixline/configs/offline/<preset>.yaml or a YAML path")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config key (sections run, cql)")

@@ -8,6 +8,7 @@ from pathlib import Path
 from mixline.data.atomic import atomic_write_text
 from mixline.report.curves import plot_runs, read_history, save_figure
 
+ALGO_NAMES = {"cql": "CQL", "cql_bc": "CQL+BC (CQL with a BC term)", "iql": "IQL", "bc": "BC"}
 OFFLINE_SERIES = (("loss/bellman", "Bellman loss"), ("cql/gap", "CQL gap"), ("cql/alpha_prime", "α′"),
                   ("loss/actor", "actor loss"))
 
@@ -45,8 +46,9 @@ def write_report(pipe) -> Path:
             plots[s] = plot_runs({s: d}, out / f"curves_{s}.png", title=f"coffee/{s} (PPO, {r.train_preset})")
     if (out / "train" / "full_ppo" / "history.jsonl").is_file():
         plots["full_ppo"] = plot_runs({"PPO on coffee/full": out / "train" / "full_ppo"}, out / "curves_full_ppo.png")
-    if (out / "offline" / "cql" / "history.jsonl").is_file():
-        plots["cql"] = plot_offline(out / "offline" / "cql", out / "cql_losses.png")
+    for algo in ("cql", "cql_bc"):
+        if (out / "offline" / algo / "history.jsonl").is_file():
+            plots[algo] = plot_offline(out / "offline" / algo, out / f"{algo}_losses.png")
     lines = [f"# Mixline run: {out}", "",
              f"Recipe: {json.dumps({k: v for k, v in vars(r).items()}, default=str)}", "",
              "## Stages (PPO)", "", "| stage | iterations | env steps | wall-clock (s) | stop | start bank |",
@@ -69,7 +71,8 @@ def write_report(pipe) -> Path:
               f"{c.get('stage_reached_counts')}; `{c.get('dataset')}`", "",
               f"## Whole task (coffee/full, {r.eval_episodes} episodes, seed {r.seeds()['eval']})", "",
               "| | policy | success (95% CI) | stage success | mean length | mean return |", "|---|---|---|---|---|---|",
-              _row("(a)", "CQL on the collected dataset", res.get("7_eval_cql")),
+              *[_row(f"(a{k + 1})", f"{ALGO_NAMES.get(a, a)} on the collected dataset", res.get(f"7_eval_{a}"))
+                for k, a in enumerate(x for x in r.offline_algos if x != "bc")],
               _row("(b)", "BC on the same data", res.get("7_eval_bc")),
               _row("(c)", "stage policies chained, oracle switching", res.get("7_eval_chain")),
               _row("(d)", f"PPO on coffee/full from scratch ({res.get('6_train_ppo_full', {}).get('env_steps')} env "
@@ -77,7 +80,7 @@ def write_report(pipe) -> Path:
               "", "## Plots", ""]
     lines += [f"![{k}]({Path(p).name})" for k, p in plots.items()]
     v = res.get("8_video", {})
-    lines += ["", f"Video of the CQL policy: `{Path(v['video']).name}`" if v.get("video") else
+    lines += ["", f"Video of the offline policy: `{Path(v['video']).name}`" if v.get("video") else
               f"Video: not rendered ({v.get('error', 'disabled')})"]
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
@@ -107,9 +110,9 @@ def write_report_json(pipe) -> Path:
                      "attempts": t.get("attempts", [])}
     c = res.get("4_collect", {})
     offline = {}
-    for algo in ("cql", "bc"):
+    for algo in r.offline_algos:
         o = res.get(f"5_offline_{algo}", {})
-        offline[algo] = {"algorithm": algo, "updates": o.get("updates"), "wall_s": o.get("wall_clock_s"),
+        offline[algo] = {"algorithm": ALGO_NAMES.get(algo, algo), "updates": o.get("updates"), "wall_s": o.get("wall_clock_s"),
                          **(_success(res.get(f"7_eval_{algo}")) or {})}
     out = {"preset": pipe.preset, "overrides": list(pipe.overrides), "recipe": dataclasses.asdict(r),
            "seeds": r.seeds(), "stages": stages,
