@@ -214,22 +214,31 @@ class CQLConfig:
         return list(self.actor_hidden or self.hidden)
 
 
+def build_actor(cfg: CQLConfig, obs_dim: int, action_dim: int):
+    """(actor, its Adam) of an offline learner."""
+    actor = TanhGaussianActor(obs_dim, action_dim, cfg.actor_layers, cfg.activation)
+    return actor, torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
+
+
+def build_critics(cfg: CQLConfig, obs_dim: int, action_dim: int, obs_norm: RunningNorm):
+    """(Q ensemble, its frozen Polyak target, its Adam), all on the actor's normalizer."""
+    critic = QEnsemble(obs_dim, action_dim, list(cfg.hidden), cfg.activation, obs_norm, cfg.num_critics)
+    target = copy.deepcopy(critic).requires_grad_(False)
+    target.obs_norm = obs_norm  # one normalizer for all networks
+    return critic, target, torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
+
+
 class CQL:
     """Networks, optimizers and the update. `update(batch)` takes a dict of (B, ...) tensors:
     observations, actions, rewards, next_observations, terminals."""
 
     def __init__(self, cfg: CQLConfig, obs_dim: int, action_dim: int):
         self.cfg, self.action_dim = cfg, action_dim
-        h = list(cfg.hidden)
-        self.actor = TanhGaussianActor(obs_dim, action_dim, cfg.actor_layers, cfg.activation)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.actor, self.actor_opt = build_actor(cfg, obs_dim, action_dim)
         self.steps = 0
         if cfg.algo == "bc":
             return
-        self.critic = QEnsemble(obs_dim, action_dim, h, cfg.activation, self.actor.obs_norm, cfg.num_critics)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.critic_target.obs_norm = self.actor.obs_norm  # one normalizer for all networks
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.critic, self.critic_target, self.critic_opt = build_critics(cfg, obs_dim, action_dim, self.actor.obs_norm)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
         self.log_alpha_prime = torch.zeros((), requires_grad=True)

@@ -14,12 +14,11 @@ interface (`update`, `state_dict`, `actor`, `parameters`) and the same networks:
 """
 from __future__ import annotations
 
-import copy
 import math
 
 import torch
 
-from mixline.algos.cql import CQLConfig, QEnsemble, TanhGaussianActor, gradient_step
+from mixline.algos.cql import CQLConfig, build_actor, build_critics, gradient_step
 from mixline.algos.networks import mlp
 from mixline.algos.normalizer import RunningNorm
 
@@ -46,14 +45,9 @@ class IQL:
 
     def __init__(self, cfg: CQLConfig, obs_dim: int, action_dim: int):
         self.cfg, self.action_dim = cfg, action_dim
-        h = list(cfg.hidden)
-        self.actor = TanhGaussianActor(obs_dim, action_dim, cfg.actor_layers, cfg.activation)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.critic = QEnsemble(obs_dim, action_dim, h, cfg.activation, self.actor.obs_norm, cfg.num_critics)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.critic_target.obs_norm = self.actor.obs_norm  # one normalizer for all networks
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.value = ValueNet(obs_dim, h, cfg.activation, self.actor.obs_norm)
+        self.actor, self.actor_opt = build_actor(cfg, obs_dim, action_dim)
+        self.critic, self.critic_target, self.critic_opt = build_critics(cfg, obs_dim, action_dim, self.actor.obs_norm)
+        self.value = ValueNet(obs_dim, list(cfg.hidden), cfg.activation, self.actor.obs_norm)
         self.value_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.critic_lr)
         self.steps = 0
 
