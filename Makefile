@@ -24,4 +24,8 @@ run: install
 test: install
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -m pytest -q
 
-.PHONY: install run test
+# ruff with the rule sets in pyproject.toml (CI runs it before the tests)
+lint: install
+	$(BIN)/ruff check src tests benchmarks
+
+.PHONY: install run test lint

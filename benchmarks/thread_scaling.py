@@ -30,6 +30,7 @@ import mujoco
 
 from mixline.bench.env_throughput import RawStepper
 
+
 def make_worlds(task: str, num_envs: int, count: int, threads: int = 1) -> RawStepper:
     """The bench's raw stepper over `count` MjData at the first `count` states of a freshly reset
     env, its controls held at the reset's (also written into the worlds, for the plain loops)."""

@@ -109,7 +109,8 @@ def test_table_gives_the_final_tenth_mean_std_and_interval_over_seeds(tmp_path):
         dirs.append(d)
     md = table({"locomotion/ant": {"ppo": dirs}}, {str(d): 120.0 for d in dirs})
     half = 12.706 * 50**0.5 / 2**0.5  # t(1) · std / sqrt(2), std = sqrt(50)
-    assert f"| locomotion/ant | ppo | 2 | return 15 ± 7.07 ({15 - half:.3g} to {15 + half:.3g}) | 10, 20 | 2000 | 2.0 |" in md
+    assert (f"| locomotion/ant | ppo | 2 | return 15 ± 7.07 ({15 - half:.3g} to {15 + half:.3g}) | "
+            f"10, 20 | 2000 | 2.0 |") in md
 
 
 def test_an_interrupted_run_is_not_recorded_as_finished(tmp_path, monkeypatch):

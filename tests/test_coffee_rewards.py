@@ -334,7 +334,8 @@ def test_stir_force_and_cup_still_penalties(st, cfg):
 def test_collision_only_above_threshold(st, cfg):
     assert f(R.collision(st, cfg)) == 0
     for field, value in (("arm_table_force", torch.tensor([[49.0, 10.0]])),
-                         ("arm_other_object_force", torch.tensor([[0.0, 49.0]])), ("arm_arm_force", torch.tensor([49.]))):
+                         ("arm_other_object_force", torch.tensor([[0.0, 49.0]])),
+                         ("arm_arm_force", torch.tensor([49.]))):
         assert f(R.collision(st.replace(**{field: value}), cfg)) == 0
     hard = st.replace(arm_table_force=torch.tensor([[51.0, 0.0]]), arm_other_object_force=torch.tensor([[0.0, 80.0]]),
                       arm_arm_force=torch.tensor([600.0]))

@@ -1,6 +1,7 @@
 """Stage-1 success and failure predicates on states that should and should not count."""
 import dataclasses
 from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
@@ -292,7 +293,8 @@ def test_truncate_on_success_ends_the_episode_without_terminating(monkeypatch):
         mixline.make_env("coffee/grasp_lift", 1, terminate_on_success=True, truncate_on_success=True)
 
 
-INSERT_BANK = str(Path(__file__).resolve().parents[1] / "checkpoints/insert/start_states_eval.npz")  # stage-1 success states (objects lifted in hand)
+# stage-1 success states (objects lifted in hand)
+INSERT_BANK = str(Path(__file__).resolve().parents[1] / "checkpoints/insert/start_states_eval.npz")
 
 
 @pytest.mark.parametrize("stage_reached, expect", [(0, True), (1, False), (2, False)])

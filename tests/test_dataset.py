@@ -121,10 +121,8 @@ def test_stage_chain_hands_each_env_to_its_stage_policy():
 
 def test_collect_command_writes_a_minari_dataset(tmp_path, capsys):
     import json
-    from pathlib import Path
 
     from mixline.cli import main
-    ROOT = Path(__file__).resolve().parents[1]
     out = tmp_path / "ds"
     rc = main(["collect", "--source", "expert", "--episodes", "4", "--num-envs", "2", "--seed", "1", "--out", str(out),
                "--set", "env.episode_length=30", "--threads", "1", "--json", "--quiet"])
@@ -173,7 +171,8 @@ def test_shipped_stage_policies_chained_solve_the_full_task(tmp_path):
     from mixline.cli import main
     ROOT = Path(__file__).resolve().parents[1]
     out = tmp_path / "ds"
-    pols = [x for s in ("grasp_lift", "insert", "stir") for x in ("--policy", f"{s}={ROOT}/checkpoints/{s}/policy_checkpoint.pt")]
+    pols = [x for s in ("grasp_lift", "insert", "stir")
+            for x in ("--policy", f"{s}={ROOT}/checkpoints/{s}/policy_checkpoint.pt")]
     assert main(["collect", "--source", "policies", *pols, "--episodes", "8", "--num-envs", "8", "--seed", "5",
                  "--out", str(out), "--json", "--quiet", "--threads", "1"]) == 0
     meta = json.loads((out / "data" / "metadata.json").read_text())

@@ -185,7 +185,8 @@ def test_compiled_step_matches_the_eager_step():
 
     from mixline.tasks.coffee import rewards
     rewards._DEVICE_CONSTANTS.clear()  # as in a fresh process: the compiled env must not rely on an eager one's cache
-    comp, eager = mixline.make_env("coffee/grasp_lift", compiled=True, **kw), mixline.make_env("coffee/grasp_lift", **kw)
+    comp, eager = (mixline.make_env("coffee/grasp_lift", compiled=True, **kw),
+                   mixline.make_env("coffee/grasp_lift", **kw))
     graphs = counters["stats"]["unique_graphs"]
     g = torch.Generator().manual_seed(0)
     try:

@@ -83,7 +83,8 @@ def test_heldout_env_drops_training_aids_and_stages_2_3_need_a_heldout_bank():
     kw = heldout.heldout_env_config("coffee/grasp_lift", {"state_bank_fraction": 0.5, "state_bank": "b.npz",
                                                           "compiled": True, "gripper": "auto"}, "")
     assert kw == {"gripper": "auto", "terminate_on_success": True, "truncate_on_success": False}
-    assert heldout.heldout_env_config("coffee/insert", {"state_bank": "train.npz"}, "held.npz")["state_bank"] == "held.npz"
+    assert heldout.heldout_env_config("coffee/insert", {"state_bank": "train.npz"},
+                                      "held.npz")["state_bank"] == "held.npz"
     with pytest.raises(ConfigError, match="run.eval_bank"):
         heldout.heldout_env_config("coffee/stir", {"state_bank": "train.npz"}, "")
     with pytest.raises(ConfigError, match="eval_seed"):

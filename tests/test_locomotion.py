@@ -59,7 +59,7 @@ def test_actions_map_onto_the_ctrlrange_and_time_limit_truncates():
     env = mixline.make_env("locomotion/humanoid", 2, seed=0, num_threads=1, episode_length=5,
                            terminate_when_unhealthy=False)
     env.reset()
-    for t in range(4):
+    for _ in range(4):
         _, _, terminated, truncated, _ = env.step(torch.ones(2, env.action_dim))
         assert not truncated.any()
     assert torch.allclose(env.backend.ctrl, torch.as_tensor(env.mj_model.actuator_ctrlrange[:, 1]).expand(2, -1))

@@ -277,7 +277,8 @@ def test_actor_hidden_sizes_the_actor_only_and_survives_export(tmp_path):
     from mixline.train.offline import load_offline_policy
     path = _dataset(tmp_path / "d", episodes=2, length=10)
     cfg = build_offline(str(path), {"run": {"updates": 4, "log_every": 2, "checkpoint_every": 4},
-                                    "cql": {"hidden": [16], "actor_hidden": [32, 24], "batch_size": 8, "num_actions": 2}})
+                                    "cql": {"hidden": [16], "actor_hidden": [32, 24], "batch_size": 8,
+                                            "num_actions": 2}})
     runner = OfflineRunner(cfg, tmp_path / "r", writer=False)
     runner.train()
     widths = lambda m: [p.shape[0] for n, p in m.named_parameters() if n.endswith("weight") and p.dim() == 2]

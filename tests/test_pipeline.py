@@ -164,11 +164,14 @@ def test_init_from_starts_training_from_the_given_policy(tmp_path, capsys):
     small = [x for kv in ("run.num_envs=4", "ppo.horizon=8", "run.max_iterations=1", "wait=off")
              for x in ("--set", kv)]
     a = tmp_path / "a"
-    assert main(["train", "--task", "coffee/grasp_lift", "--preset", "smoke", "--run-dir", str(a), "--quiet", *small]) == 0
+    assert main(["train", "--task", "coffee/grasp_lift", "--preset", "smoke", "--run-dir", str(a), "--quiet",
+                 *small]) == 0
     b = tmp_path / "b"
     assert main(["train", "--task", "coffee/grasp_lift", "--preset", "smoke", "--run-dir", str(b), "--quiet", *small,
-                 "--set", "ppo.lr=1e-12", "--set", "ppo.lr_schedule=fixed", "--set", "run.seed=9", "--init-from", str(a / "policy_checkpoint.pt")]) == 0
-    src, got = checkpoint.load(a / "policy_checkpoint.pt", policy_ok=True), checkpoint.load(b / "checkpoints" / "latest.pt")
+                 "--set", "ppo.lr=1e-12", "--set", "ppo.lr_schedule=fixed", "--set", "run.seed=9",
+                 "--init-from", str(a / "policy_checkpoint.pt")]) == 0
+    src, got = (checkpoint.load(a / "policy_checkpoint.pt", policy_ok=True),
+                checkpoint.load(b / "checkpoints" / "latest.pt"))
     weights = [k for k in src["model"] if "norm" not in k]
     assert weights and all(torch.allclose(src["model"][k], got["model"][k], atol=1e-6) for k in weights)
     capsys.readouterr()

@@ -431,7 +431,8 @@ def test_fused_and_compiled_update_learns_what_the_reference_update_learns():
     ref, ref_stats = _cpu_preset_updates(["ppo.fused_optimizer=false", "ppo.compile=false"])
     fast, fast_stats = _cpu_preset_updates(["ppo.fused_optimizer=true", "ppo.compile=true"])
     assert max(float((a - b).abs().max()) for a, b in zip(ref, fast)) < 1e-5
-    moved = max(float((a - b).abs().max()) for a, b in zip(ref, _cpu_preset_updates(["ppo.fused_optimizer=false"], 1)[0]))
+    moved = max(float((a - b).abs().max())
+                for a, b in zip(ref, _cpu_preset_updates(["ppo.fused_optimizer=false"], 1)[0]))
     assert moved > 1e-3  # the second update changed the parameters by far more than the tolerance
     for k, v in ref_stats.items():
         assert fast_stats[k] == pytest.approx(v, rel=1e-4, abs=1e-6), k

@@ -116,7 +116,7 @@ def test_a_non_finite_loss_skips_the_update_with_a_warning():
     torch.manual_seed(0)
     model = cfg.build_model(3, 2)
     st = RolloutStorage(4, 2, 3, 2, "cpu")
-    for t in range(4):
+    for _ in range(4):
         st.add(obs=torch.randn(2, 3), actions=torch.randn(2, 2), loss_mask=torch.ones(2, 2),
                log_prob=torch.zeros(2, 1), mu=torch.zeros(2, 2), values=torch.zeros(2, 1),
                rewards=torch.full((2, 1), math.nan), dones=torch.zeros(2, dtype=torch.bool))

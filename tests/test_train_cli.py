@@ -91,7 +91,8 @@ def test_slim_policy_checkpoint_evaluates_like_the_training_one(smoke_run, capsy
     full = json.loads(capsys.readouterr().out)
     assert main(["eval", str(smoke_run / "policy_checkpoint.pt"), *args]) == 0
     slim = json.loads(capsys.readouterr().out)
-    assert (smoke_run / "policy_checkpoint.pt").stat().st_size < (smoke_run / "checkpoints" / "latest.pt").stat().st_size
+    assert ((smoke_run / "policy_checkpoint.pt").stat().st_size
+            < (smoke_run / "checkpoints" / "latest.pt").stat().st_size)
     for key in ("successes", "mean_return", "mean_episode_length", "reward_term_means"):
         assert slim[key] == full[key], key
     # resuming needs the full training state

@@ -126,9 +126,9 @@ def test_coffee_env_runs_on_warp_with_the_same_task_code():
 def test_eval_on_warp_prints_clean_json(capsys):
     """Warp's banner and module-load lines must not land in stdout next to --json."""
     import json
+    from pathlib import Path
 
     from mixline.cli import main
-    from pathlib import Path
     ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "grasp_lift" / "policy_checkpoint.pt"
     assert main(["eval", str(ckpt), "--episodes", "2", "--num-envs", "2",
                  "--device", "warp-cpu" if DEVICE == "cpu" else DEVICE, "--set", "env.episode_length=5",

@@ -216,8 +216,8 @@ class Pipeline:
     def _eval_stage(self, stage: str, policy_dir: Path, seed: int) -> dict:
         """A stage policy alone: stage 1 from home starts, stages 2 and 3 from their held-out bank."""
         bank = ["--state-bank", str(self._heldout[stage])] if stage in self._heldout else []
-        res = _cli(["eval", str(policy_dir), "--episodes", str(self.r.eval_episodes), "--num-envs", str(self.r.num_envs),
-                    "--seed", str(seed), "--json", "--quiet", *bank])
+        res = _cli(["eval", str(policy_dir), "--episodes", str(self.r.eval_episodes),
+                    "--num-envs", str(self.r.num_envs), "--seed", str(seed), "--json", "--quiet", *bank])
         return {**res, "seed": seed}
 
     def given_policies(self) -> dict[str, Path]:
@@ -259,10 +259,12 @@ class Pipeline:
                 if stage in self._banks:
                     extra = ["--set", f"env.state_bank={self._banks[stage]}",
                              "--set", f"run.eval_bank={self._heldout[stage]}"]
-                res = self.step(f"{k + 1}_train_{stage}", lambda s=stage, e=extra: self._train_stage(s, train_dirs[s], e))
+                res = self.step(f"{k + 1}_train_{stage}",
+                                lambda s=stage, e=extra: self._train_stage(s, train_dirs[s], e))
                 train_dirs[stage] = Path(res.get("run_dir", train_dirs[stage]))  # the attempt that was selected
             if stage not in given:  # the stage's own figure: 256 fresh episodes on a seed no step used
-                self.step(f"{k + 1}_eval_{stage}", lambda s=stage: self._eval_stage(s, train_dirs[s], seeds["stage_eval"]))
+                self.step(f"{k + 1}_eval_{stage}",
+                          lambda s=stage: self._eval_stage(s, train_dirs[s], seeds["stage_eval"]))
             if k + 1 < len(STAGES) and STAGES[k + 1] not in given:  # the next stage is trained: its banks
                 nxt = STAGES[k + 1]
                 bank = out / "banks" / f"{nxt}_start.npz"
@@ -289,7 +291,8 @@ class Pipeline:
             self.step(f"5_offline_{algo}", lambda a=argv: _cli(a))
         if r.baseline:
             budget = sum(a["env_steps"] for k, s in enumerate(STAGES)  # every attempt of every stage
-                         for a in self.results[f"{k + 1}_train_{s}"].get("attempts", [self.results[f"{k + 1}_train_{s}"]]))
+                         for a in self.results[f"{k + 1}_train_{s}"].get("attempts",
+                                                                          [self.results[f"{k + 1}_train_{s}"]]))
             from mixline.train.config import make_config
             full = make_config("coffee/full", r.train_preset)
             iters = max(1, math.ceil(budget / (full.run.num_envs * full.ppo.horizon)))

@@ -256,7 +256,8 @@ class CQL:
         d = {k: m.state_dict() for k, m in self.modules().items()}
         d["steps"] = self.steps
         if self.cfg.algo != "bc":
-            d["log_alpha"], d["log_alpha_prime"] = self.log_alpha.detach().clone(), self.log_alpha_prime.detach().clone()
+            d["log_alpha"], d["log_alpha_prime"] = (self.log_alpha.detach().clone(),
+                                                    self.log_alpha_prime.detach().clone())
         return d
 
     def load_state_dict(self, d: dict) -> None:

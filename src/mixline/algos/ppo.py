@@ -91,11 +91,13 @@ class PPOConfig:
         require(not (self.actor_per_arm and self.shared),
                 "config key 'ppo.actor_per_arm' needs 'ppo.shared: false' (separate actor and critic)")
         require(self.reward_scale > 0, f"config key 'ppo.reward_scale' must be > 0, got {self.reward_scale}")
-        require(self.credit in ("team", "per_arm"), f"config key 'ppo.credit' must be team or per_arm, got {self.credit!r}")
+        require(self.credit in ("team", "per_arm"),
+                f"config key 'ppo.credit' must be team or per_arm, got {self.credit!r}")
         require(self.cql_penalty in ("violation", "linear"),
                 f"config key 'ppo.cql_penalty' must be violation or linear, got {self.cql_penalty!r}")
         require(self.cql_alpha_lr > 0, f"config key 'ppo.cql_alpha_lr' must be > 0, got {self.cql_alpha_lr}")
-        require(self.cql_batch >= 1 and self.cql_memory >= 1, "config keys 'ppo.cql_batch', 'ppo.cql_memory' must be >= 1")
+        require(self.cql_batch >= 1 and self.cql_memory >= 1,
+                "config keys 'ppo.cql_batch', 'ppo.cql_memory' must be >= 1")
 
     def build_model(self, obs_dim: int, action_dim: int, obs_clip: float = 5.0,
                     groups: dict[str, list[int]] | None = None) -> ActorCritic:

@@ -16,7 +16,7 @@ the loss like locked ones (the policy did not choose them).
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -89,7 +89,8 @@ class WaitSchedule:
         self.group_cols = torch.zeros((len(names), action_dim), device=device)  # (G, A) 0/1
         for k, g in enumerate(names):
             self.group_cols[k, groups[g]] = 1.0
-        self.trainable = 1.0 - (passive.float().to(device) if passive is not None else torch.zeros(action_dim, device=device))
+        self.trainable = 1.0 - (passive.float().to(device) if passive is not None
+                                else torch.zeros(action_dim, device=device))
         self.names = names
         self.phase = 0
         self.phase_start = 0  # iteration the phase began

@@ -64,8 +64,9 @@ def run_benchmark(preset: str, sets: list[str], threads: list[int], seconds: flo
                   algos=("cql", "bc"), log=None) -> dict:
     base = make_offline_config("synthetic", preset, sets).cql
     out = {"preset": preset, "sets": sets, "batch_size": base.batch_size, "num_actions": base.num_actions,
-           "hidden": list(base.hidden), "actor_hidden": base.actor_layers, "num_critics": base.num_critics, "obs_dim": OBS_DIM,
-           "action_dim": ACTION_DIM, "seconds": seconds, "repeats": repeats, "machine": machine_info(),
+           "hidden": list(base.hidden), "actor_hidden": base.actor_layers, "num_critics": base.num_critics,
+           "obs_dim": OBS_DIM, "action_dim": ACTION_DIM, "seconds": seconds, "repeats": repeats,
+           "machine": machine_info(),
            "results": {}}
     for algo in algos:
         cfg = make_offline_config("synthetic", preset, [*sets, f"cql.algo={algo}"]).cql
@@ -79,8 +80,10 @@ def run_benchmark(preset: str, sets: list[str], threads: list[int], seconds: flo
 
 def format_table(r: dict) -> str:
     lines = [f"offline updates/s, preset {r['preset']}, batch {r['batch_size']}, {r['num_actions']} random + "
-             f"{r['num_actions']} policy actions, critics {r['hidden']}, actor {r['actor_hidden']}, {r['num_critics']} critics:"]
+             f"{r['num_actions']} policy actions, critics {r['hidden']}, actor {r['actor_hidden']}, "
+             f"{r['num_critics']} critics:"]
     for algo, rows in r["results"].items():
         lines += [f"  {algo}: {u['threads']} thread(s): {u['updates_per_s']:.1f} updates/s, "
-                  f"{u['gflop_per_update']:.2f} GFLOP (matmul) per update = {u['gflop_per_s']:.0f} GFLOP/s" for u in rows]
+                  f"{u['gflop_per_update']:.2f} GFLOP (matmul) per update = {u['gflop_per_s']:.0f} GFLOP/s"
+                  for u in rows]
     return "\n".join(lines)

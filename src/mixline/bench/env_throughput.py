@@ -5,7 +5,8 @@ For each thread count T (1, the powers of two below `threads`, and `threads`) tw
 * env: `BatchedEnv.step` with random actions in [-1, 1] (a bank generated up front and cycled), on
   an env made with `num_threads=T`; reported as env steps/s (batch steps x num_envs per second).
 * raw: plain `mujoco.mj_step(m, d, substeps)` on N `MjData` copies of that env's current worlds
-  (`get_physics_state` + `mj_setState`, replaying the controls the env's action rule sends for the same action bank), scheduled over T threads by the
+  (`get_physics_state` + `mj_setState`, replaying the controls the env's action rule sends for the
+  same action bank), scheduled over T threads by the
   backend's own `WorldPool`, and nothing else. Reported as physics
   steps/s (`mj_step` substeps) and, divided by substeps, as raw env-equivalent steps/s.
 

@@ -2,7 +2,8 @@
 
 Each cycle resets all envs and runs `steps` batch steps with one action pattern (cycling through
 `PATTERNS`); with `inject`, one world's velocities are set to NaN in the middle of every cycle
-(the env must detect, reset and count it). Every step checks that no NaN/inf reaches observations or rewards. Reports steps,
+(the env must detect, reset and count it). Every step checks that no NaN/inf reaches observations
+or rewards. Reports steps,
 episodes ended (auto-resets), explicit resets, physics faults the env detected and reset, and the
 resident memory after warm-up vs at the end (growth above a few % means a leak).
 """

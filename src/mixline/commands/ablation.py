@@ -98,7 +98,8 @@ def run(args) -> int:
                     if not args.quiet:
                         print(f"[ablation] evaluating {d}", file=sys.stderr, flush=True)
                     result = _cli(["eval", str(d), "--episodes", str(args.eval_episodes), "--num-envs",
-                                   str(min(64, args.eval_episodes)), "--seed", str(args.eval_seed), "--json", "--quiet"])
+                                   str(min(64, args.eval_episodes)), "--seed", str(args.eval_seed), "--json",
+                                   "--quiet"])
                     atomic_write_text(d / EVAL_FILE, json.dumps(result))
                 wall[str(d)] = json.loads(done.read_text())["wall_clock_s"]
                 runs[t][a].append(d)

@@ -47,7 +47,8 @@ def add_parser(subparsers) -> None:
     q.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts for the update")
     q.add_argument("--repeats", type=int, default=5)
     q.add_argument("--train-iterations", type=int, default=10,
-                   help="real training iterations per round (2 rounds, each followed by the raw replay of its physics; 0 = skip)")
+                   help="real training iterations per round (2 rounds, each followed by the raw replay of its physics; "
+                        "0 = skip)")
     q.add_argument("--json", action="store_true")
     q.add_argument("--out", default=None)
     q.add_argument("--quiet", action="store_true")
@@ -154,7 +155,8 @@ def _run_ppo(args, log) -> int:
     r = run_benchmark(args.task, args.preset, args.sets, args.threads, args.repeats, args.train_iterations, log)
     lines = [f"PPO update, {r['horizon']}x{r['num_envs']} samples, {r['epochs']} epochs x {r['minibatches']} "
              f"minibatches, hidden {r['hidden']} ({'shared' if r['shared'] else 'separate'} actor/critic):"]
-    lines += [f"  {u['threads']} thread(s): {u['update_s_median']:.3f} s per update, {u['samples_per_s']:.0f} samples/s, "
+    lines += [f"  {u['threads']} thread(s): {u['update_s_median']:.3f} s per update, "
+              f"{u['samples_per_s']:.0f} samples/s, "
               f"{u['fraction_of_matmul_bound']:.2f} of its matmul bound ({u['matmul_bound_s']:.3f} s)"
               for u in r["update"]]
     if "training" in r:

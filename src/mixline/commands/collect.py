@@ -111,7 +111,8 @@ def run(args) -> int:
         elif args.source == "policies":
             actor = StageChain(env, actors, args.switch_delay)
         else:
-            actor = Mixed(env, CoffeeExpert(env), StageChain(env, actors, args.switch_delay), round(args.expert_fraction * args.num_envs))
+            actor = Mixed(env, CoffeeExpert(env), StageChain(env, actors, args.switch_delay),
+                          round(args.expert_fraction * args.num_envs))
         bar = None
         if not args.quiet:
             from tqdm import tqdm
@@ -138,7 +139,8 @@ def run(args) -> int:
     result = {"dataset": str(out), "dataset_id": dataset_id, **summary, "source": args.source, "seed": args.seed,
               "noise_scale": args.noise_scale,
               "total_wall_clock_s": round(time.perf_counter() - t_start, 2)}
-    table = (f"{result['episodes']} episodes ({result['transitions']} transitions) from {args.source}, seed {args.seed}: "
+    table = (f"{result['episodes']} episodes ({result['transitions']} transitions) from {args.source}, "
+             f"seed {args.seed}: "
              f"success {100 * result['success_rate']:.1f}%, stage reached {result['stage_reached_counts']}, "
              f"mean length {result['mean_length']:.1f}\ndataset {out} (id {dataset_id}), "
              f"{result['total_wall_clock_s']:.1f} s")

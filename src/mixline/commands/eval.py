@@ -99,8 +99,9 @@ def run(args) -> int:
     finally:
         env.close()
     result = {**summary, "checkpoint": loaded.path, "policy_kind": "offline" if loaded.offline else "ppo",
-              "trained_iterations": loaded.iteration, "trained_env_steps": loaded.env_steps, "seed": args.seed, "num_envs": args.num_envs,
-              "episode_length": env.episode_length, "env_config": {k: v for k, v in env_kw.items() if k != "num_threads"},
+              "trained_iterations": loaded.iteration, "trained_env_steps": loaded.env_steps, "seed": args.seed,
+              "num_envs": args.num_envs, "episode_length": env.episode_length,
+              "env_config": {k: v for k, v in env_kw.items() if k != "num_threads"},
               "wait_rule": wait.hold if wait else False, "wait_phase": wait.phase_name if wait else None,
               "total_wall_clock_s": round(time.perf_counter() - t_start, 2)}
     if args.export:

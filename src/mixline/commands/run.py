@@ -34,9 +34,9 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from mixline.pipeline import Pipeline, RunRecipe
     import dataclasses
-    from mixline.pipeline import with_overrides
+
+    from mixline.pipeline import Pipeline, RunRecipe, with_overrides
     recipe = with_overrides(RunRecipe.load(args.preset), args.sets)
     if args.stage_policies:
         recipe = dataclasses.replace(recipe, stage_policies=args.stage_policies)

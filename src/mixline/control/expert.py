@@ -375,7 +375,8 @@ class CoffeeExpert:
         if bool(late.any()):
             rel_rot, rel_pos = self._in_hand(st)
             # Cup: to the meeting point, upright, hand yawed.
-            cup_tcp_pos, cup_tcp_rot = self._tcp_for_object(self.cup_meet.expand(n, 3), self.cup_meet_rot.expand(n, 3, 3),
+            cup_tcp_pos, cup_tcp_rot = self._tcp_for_object(self.cup_meet.expand(n, 3),
+                                                            self.cup_meet_rot.expand(n, 3, 3),
                                                             rel_pos[:, 1], rel_rot[:, 1])
             put(late, cup_tcp_pos, cup_tcp_rot, arm=1)
             # Spoon: tip goal from the measured cup (staging: above the meeting point).

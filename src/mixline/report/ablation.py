@@ -53,7 +53,8 @@ def metrics_of(task: str, evaluated: bool = False) -> list[tuple[str, str]]:
     ev = [("eval/success_rate", "eval success") if coffee else ("eval/mean_return", "eval return")] if evaluated else []
     if not coffee:
         return [("rollout/return", "return"), *ev]
-    arms = [(f"rollout/subgoal_{a}", f"{a} sub-goal") for a in ("spoon_arm", "cup_arm")] if task == "coffee/grasp_lift" else []
+    arms = ([(f"rollout/subgoal_{a}", f"{a} sub-goal") for a in ("spoon_arm", "cup_arm")]
+            if task == "coffee/grasp_lift" else [])
     return [("rollout/success_rolling", "success"), *arms, ("rollout/return", "return"), *ev]
 
 
@@ -105,7 +106,8 @@ def welch(base, other) -> tuple[float, float, float]:
 
 
 def table(runs: dict, wall: dict) -> str:
-    lines = ["| task | algo | seeds | final (mean ± std over seeds, 95% CI) | per seed | env steps | wall-clock per run (min) |",
+    lines = ["| task | algo | seeds | final (mean ± std over seeds, 95% CI) | per seed | env steps | "
+             "wall-clock per run (min) |",
              "|---|---|---|---|---|---|---|"]
     # {(task, algo, history key): each seed's final value}, read once for both tables
     metrics = {task: metrics_of(task, _evaluated(algos)) for task, algos in runs.items()}
@@ -121,7 +123,8 @@ def table(runs: dict, wall: dict) -> str:
             steps = [steps_of[d] for d in dirs]
             minutes = [wall.get(str(d), float("nan")) / 60 for d in dirs]
             sd = float(np.std(finals, ddof=1)) if len(finals) > 1 else 0.0
-            lines.append(f"| {task} | {algo} | {len(dirs)} | {label} {_fmt(m)} ± {_fmt(sd)} ({_fmt(lo)} to {_fmt(hi)}) | "
+            lines.append(f"| {task} | {algo} | {len(dirs)} | "
+                         f"{label} {_fmt(m)} ± {_fmt(sd)} ({_fmt(lo)} to {_fmt(hi)}) | "
                          f"{', '.join(_fmt(x) for x in finals)} | {int(np.mean(steps))} | "
                          f"{np.mean(minutes):.1f} |")
     return "\n".join(lines + _differences(runs, metrics, finals_of) + _constraint(runs))
@@ -156,8 +159,9 @@ def _constraint(runs: dict) -> list[str]:
                 _, alpha = series(d, "cql/alpha_prime")
                 if len(gap) == 0:
                     continue
-                rows.append(f"| {task} | {algo} | {Path(d).name} | {gap.mean():.3g} | {gap.min():.3g} to {gap.max():.3g} | "
-                            f"{(gap > 0).mean():.0%} | {alpha.min():.2g} to {alpha.max():.2g}, {alpha[-1]:.2g} at the end |")
+                rows.append(f"| {task} | {algo} | {Path(d).name} | {gap.mean():.3g} | "
+                            f"{gap.min():.3g} to {gap.max():.3g} | {(gap > 0).mean():.0%} | "
+                            f"{alpha.min():.2g} to {alpha.max():.2g}, {alpha[-1]:.2g} at the end |")
     if not rows:
         return []
     return ["", "| task | algo | run | mean gap E_ρV − E_DV | gap range | iterations with gap > 0 | α′ |",

@@ -70,13 +70,15 @@ def write_report(pipe) -> Path:
               f"`{r.collect_source}`; success {100 * c.get('success_rate', 0):.1f}%, stage reached "
               f"{c.get('stage_reached_counts')}; `{c.get('dataset')}`", "",
               f"## Whole task (coffee/full, {r.eval_episodes} episodes, seed {r.seeds()['eval']})", "",
-              "| | policy | success (95% CI) | stage success | mean length | mean return |", "|---|---|---|---|---|---|",
+              "| | policy | success (95% CI) | stage success | mean length | mean return |",
+              "|---|---|---|---|---|---|",
               *[_row(f"(a{k + 1})", f"{ALGO_NAMES.get(a, a)} on the collected dataset", res.get(f"7_eval_{a}"))
                 for k, a in enumerate(x for x in r.offline_algos if x != "bc")],
               _row("(b)", "BC on the same data", res.get("7_eval_bc")),
               _row("(c)", "stage policies chained, oracle switching", res.get("7_eval_chain")),
               _row("(d)", f"PPO on coffee/full from scratch ({res.get('6_train_ppo_full', {}).get('env_steps')} env "
-                   f"steps; budget {res.get('6_train_ppo_full', {}).get('env_step_budget')})", res.get("7_eval_ppo_full")),
+                   f"steps; budget {res.get('6_train_ppo_full', {}).get('env_step_budget')})",
+                   res.get("7_eval_ppo_full")),
               "", "## Plots", ""]
     lines += [f"![{k}]({Path(p).name})" for k, p in plots.items()]
     v = res.get("8_video", {})
@@ -112,8 +114,8 @@ def write_report_json(pipe) -> Path:
     offline = {}
     for algo in r.offline_algos:
         o = res.get(f"5_offline_{algo}", {})
-        offline[algo] = {"algorithm": ALGO_NAMES.get(algo, algo), "updates": o.get("updates"), "wall_s": o.get("wall_clock_s"),
-                         **(_success(res.get(f"7_eval_{algo}")) or {})}
+        offline[algo] = {"algorithm": ALGO_NAMES.get(algo, algo), "updates": o.get("updates"),
+                         "wall_s": o.get("wall_clock_s"), **(_success(res.get(f"7_eval_{algo}")) or {})}
     out = {"preset": pipe.preset, "overrides": list(pipe.overrides), "recipe": dataclasses.asdict(r),
            "seeds": r.seeds(), "stages": stages,
            "collection": {"episodes": c.get("episodes"), "transitions": c.get("transitions"),

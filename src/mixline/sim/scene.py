@@ -127,7 +127,8 @@ def coffee_scene_xml(physics: PhysicsOptions = PhysicsOptions()) -> str:
   <visual><global offwidth="1280" offheight="960"/><quality shadowsize="2048"/>
     <headlight ambient="0.2 0.2 0.2" diffuse="0.25 0.25 0.25" specular="0.1 0.1 0.1"/></visual>
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.32 0.34 0.36" rgb2="0.26 0.28 0.30" width="256" height="256"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.32 0.34 0.36" rgb2="0.26 0.28 0.30" \
+width="256" height="256"/>
     <texture name="wood" type="2d" builtin="flat" rgb1="0.55 0.40 0.26" width="8" height="8"/>
     <material name="floor" texture="grid" texrepeat="8 8"/>
     <material name="table" texture="wood" rgba="0.62 0.47 0.32 1"/>
@@ -147,14 +148,18 @@ def coffee_scene_xml(physics: PhysicsOptions = PhysicsOptions()) -> str:
     <camera name="closeup" pos="0.66 -0.05 0.66" xyaxes="0.000 1.000 -0.000 -0.864 0.000 0.504" fovy="30"/>
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 {-TABLE_HEIGHT}" material="floor"/>
     <geom name="table" type="box" size="{franka._fmt(TABLE_HALF)}" pos="{franka._fmt(TABLE_POS)}" material="table"/>
-    <geom name="spoon_rest" type="box" size="{franka._fmt(SPOON_REST_HALF)}" pos="{franka._fmt(SPOON_REST_POS)}" material="shelf"/>
-    <geom name="cup_shelf" type="box" size="{franka._fmt(CUP_SHELF_HALF)}" pos="{franka._fmt(CUP_SHELF_POS)}" material="shelf"/>
+    <geom name="spoon_rest" type="box" size="{franka._fmt(SPOON_REST_HALF)}" pos="{franka._fmt(SPOON_REST_POS)}" \
+material="shelf"/>
+    <geom name="cup_shelf" type="box" size="{franka._fmt(CUP_SHELF_HALF)}" pos="{franka._fmt(CUP_SHELF_POS)}" \
+material="shelf"/>
     {arms[0]}
     {arms[1]}
     <body name="spoon" pos="{sx} {sy} {sz}">
       <freejoint name="spoon"/>
-      <geom name="spoon_handle" type="box" size="{franka._fmt(SPOON_HANDLE_HALF)}" mass="{SPOON_HANDLE_MASS}" material="spoon" friction="1.2 0.01 0.0001"/>
-      <geom name="spoon_bowl" type="box" size="{franka._fmt(SPOON_BOWL_HALF)}" pos="{bowl_x} 0 0" mass="{SPOON_BOWL_MASS}" material="spoon"/>
+      <geom name="spoon_handle" type="box" size="{franka._fmt(SPOON_HANDLE_HALF)}" mass="{SPOON_HANDLE_MASS}" \
+material="spoon" friction="1.2 0.01 0.0001"/>
+      <geom name="spoon_bowl" type="box" size="{franka._fmt(SPOON_BOWL_HALF)}" pos="{bowl_x} 0 0" \
+mass="{SPOON_BOWL_MASS}" material="spoon"/>
       <site name="spoon_grasp" pos="{SPOON_GRASP_X} 0 0" size="0.005" rgba="0 1 0 1" group="4"/>
       <site name="spoon_tip" pos="{SPOON_TIP_X} 0 0" size="0.005" rgba="0 0 1 1" group="4"/>
     </body>

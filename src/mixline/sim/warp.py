@@ -107,7 +107,8 @@ class WarpBackend:
             setattr(self, name, t(getattr(d, name)))
         self._overflow = t(d.overflow)
         o = mjw.OverflowType
-        self._fatal = int(o.NEFC) | int(o.NJMAX_NNZ) | int(o.BROADPHASE) | int(o.NARROWPHASE) | int(o.CCD) | int(o.NVMAX)
+        self._fatal = (int(o.NEFC) | int(o.NJMAX_NNZ) | int(o.BROADPHASE) | int(o.NARROWPHASE) | int(o.CCD)
+                       | int(o.NVMAX))
         self._m.opt.warn_overflow &= ~(int(o.ITERATIONS) | int(o.LS_ITERATIONS))  # as quiet as MuJoCo C
         self._mask = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
         self._graph = None

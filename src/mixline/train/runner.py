@@ -46,7 +46,8 @@ class OnPolicyRunner:
         distributed.broadcast_module(self.model)  # every rank starts from rank 0's parameters
         self.ppo = PPO(self.model, cfg.ppo)
         # the rollout's policy and value evaluation (ppo.compile: one compiled graph for the batch)
-        self._act = torch.compile(self.model.mean_and_value, dynamic=False) if cfg.ppo.compile else self.model.mean_and_value
+        self._act = (torch.compile(self.model.mean_and_value, dynamic=False) if cfg.ppo.compile
+                     else self.model.mean_and_value)
         if cfg.ppo.cql and cfg.ppo.cql_dataset:  # CQL+PPO: D = the dataset's states
             from mixline.data.dataset import load_flat
             flat = load_flat(cfg.ppo.cql_dataset, obs_dim=env.obs_dim)

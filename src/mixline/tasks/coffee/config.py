@@ -108,7 +108,8 @@ class CoffeeConfig:
         require(not (self.terminate_on_success and self.truncate_on_success),
                 "config keys 'terminate_on_success' and 'truncate_on_success' exclude each other")
         require(not self.observe_stage or self.stage == "full",
-                f"config key 'observe_stage' is for stage 'full' (a stage task's stage is fixed), got stage {self.stage!r}")
+                f"config key 'observe_stage' is for stage 'full' (a stage task's stage is fixed), "
+                f"got stage {self.stage!r}")
         require(self.episode_length > 0, f"config key 'episode_length' must be > 0, got {self.episode_length}")
         require(self.control_dt > 0, f"config key 'control_dt' must be > 0, got {self.control_dt}")
         require(self.substeps > 0, f"config key 'substeps' must be > 0, got {self.substeps}")

@@ -2,7 +2,8 @@
 
 Every term is a small pure function `term(st, cfg, ctx)` of a `CoffeeState`, returning an
 *unweighted* value, (N, 2) for terms of each arm (spoon arm, cup arm) and (N,) for terms of the
-scene; its weight is the config key `w_<name>`. Penalties return non-negative magnitudes and carry negative weights. `ctx` holds what is
+scene; its weight is the config key `w_<name>`. Penalties return non-negative magnitudes and carry
+negative weights. `ctx` holds what is
 not physics state: "fall" (N,) bool (the task's failure flags) and "stir_delta" (N,) (the change of
 |swept angle| this step, rad; 0 when not stirring) from `Progress.stir`. Table of terms:
 docs/tasks.md.
@@ -332,13 +333,16 @@ class Term(NamedTuple):
 
 
 TERMS: dict[str, Term] = {
-    "distance": Term(distance, 0, 6), "reach": Term(reach, 0, 2), "rotation": Term(rotation, -2, 2), "around": Term(around_term, 0, 3),
+    "distance": Term(distance, 0, 6), "reach": Term(reach, 0, 2), "rotation": Term(rotation, -2, 2),
+    "around": Term(around_term, 0, 3),
     "grasp_pose": Term(grasp_pose, 0, 2),
     "finger": Term(finger, 0, 2), "lift": Term(lift, 0, 2),
-    "held": Term(held, 0, 2), "insert_approach": Term(insert_approach, 0, 1), "insert_xy": Term(insert_xy, 0, 1), "insert_align": Term(insert_align, 0, 1),
+    "held": Term(held, 0, 2), "insert_approach": Term(insert_approach, 0, 1), "insert_xy": Term(insert_xy, 0, 1),
+    "insert_align": Term(insert_align, 0, 1),
     "insert_depth": Term(insert_depth, 0, 1), "cup_upright": Term(cup_upright, 0, 1),
     "stir_inside": Term(stir_inside, 0, 1), "stir_progress": Term(stir_progress, -STIR_SPEED_CLIP, STIR_SPEED_CLIP),
-    "stir_streak": Term(stir_streak, 0, 1), "stir_force": Term(stir_force, 0, FORCE_EXCESS_CLIP), "cup_still": Term(cup_still, 0, CUP_SPEED_CLIP),
+    "stir_streak": Term(stir_streak, 0, 1), "stir_force": Term(stir_force, 0, FORCE_EXCESS_CLIP),
+    "cup_still": Term(cup_still, 0, CUP_SPEED_CLIP),
     "action": Term(action, 0, 18), "collision": Term(collision, 0, 5), "fall": Term(fall, 0, 1),
     "cup_tilt": Term(cup_tilt, 0, math.pi),
 }

@@ -152,7 +152,8 @@ class StateReader:
         # sensor rows of CoffeeState._sensor: fingers (2 x 2), arm-table (2), arm-other object (2),
         # arm-arm, spoon-cup; each sensor's layout is (found, fx, fy, fz)
         starts = t(fingers + [force(f"{a}table") for a in ARM_PREFIX]
-                   + [force(f"{ARM_PREFIX[0]}cup"), force(f"{ARM_PREFIX[1]}spoon"), force("arm_arm"), force("spoon_cup")])
+                   + [force(f"{ARM_PREFIX[0]}cup"), force(f"{ARM_PREFIX[1]}spoon"), force("arm_arm"),
+                      force("spoon_cup")])
         self.sensor_idx = starts.unsqueeze(-1) + torch.arange(4, device=dev)
 
     def read(self, actions: torch.Tensor, buffers: StateBuffers | None = None) -> CoffeeState:

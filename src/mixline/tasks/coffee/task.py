@@ -98,7 +98,8 @@ class CoffeeTask(Task):
         from_bank = torch.zeros(n, dtype=torch.bool, device=env_ids.device)
         if self.bank is not None:
             f = self.cfg.state_bank_fraction  # no draw at 1: runs from a bank alone replay as before
-            from_bank[:] = True if f >= 1 else (torch.rand(n, generator=generator, device=self.device) < f).to(env_ids.device)
+            from_bank[:] = (True if f >= 1
+                            else (torch.rand(n, generator=generator, device=self.device) < f).to(env_ids.device))
         self.bank_start[env_ids] = from_bank
         ids = env_ids[from_bank]
         if len(ids):
