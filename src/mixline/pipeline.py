@@ -160,10 +160,16 @@ class Pipeline:
 
     def _train(self, task: str, run_dir: Path, extra: list[str], seed: int | None = None) -> dict:
         if (run_dir / "checkpoints" / "latest.pt").exists():  # cut off earlier: continue it
-            return _cli(["train", "--run-dir", str(run_dir), "--resume", "--quiet"])
-        sets = [x for kv in self.r.train_sets.get(task.split("/")[-1], []) for x in ("--set", kv)]
-        return _cli(["train", "--task", task, "--preset", self.r.train_preset, "--run-dir", str(run_dir),
-                     "--quiet", "--set", f"run.seed={self.r.seed if seed is None else seed}", *sets, *extra])
+            argv = ["train", "--run-dir", str(run_dir), "--resume", "--quiet"]
+        else:
+            sets = [x for kv in self.r.train_sets.get(task.split("/")[-1], []) for x in ("--set", kv)]
+            argv = ["train", "--task", task, "--preset", self.r.train_preset, "--run-dir", str(run_dir),
+                    "--quiet", "--set", f"run.seed={self.r.seed if seed is None else seed}", *sets, *extra]
+        res = _cli(argv, interruptible=True)
+        if res.get("stop") == "interrupted":  # a signal stopped it after saving: one line, resumable
+            raise ConfigError(f"training of {task} in {run_dir} was interrupted (checkpoint saved); run the "
+                              "same mixline run command again to continue")
+        return res
 
     def _train_stage(self, stage: str, run_dir: Path, extra: list[str]) -> dict:
         """A stage trained to its held-out target: a stalled run is continued from the best policy so

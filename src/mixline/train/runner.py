@@ -23,6 +23,8 @@ from mixline.train import checkpoint
 from mixline.train.config import TrainConfig
 from mixline.train.runlog import RunLog, stop_on_signals
 
+NO_BEST = {"success": -1.0, "iteration": 0}  # no held-out evaluation yet
+
 
 def make_train_env(cfg: TrainConfig, num_envs: int | None = None, seed: int | None = None):
     """The training env; under torch.distributed each rank's batch is seeded with seed + rank."""
@@ -68,7 +70,7 @@ class OnPolicyRunner:
         self.obs = env.reset()
         self.runlog = RunLog(self.run_dir, tensorboard=writer)
         self.heldout = None  # built at the first evaluation (an env of its own)
-        self.best = {"success": -1.0, "iteration": 0}  # the held-out best: checkpoints/best.pt
+        self.best = dict(NO_BEST)  # the held-out best: checkpoints/best.pt
         self.eval_streak = 0  # evaluations in a row at or above run.eval_target
 
     # -- checkpoints ------------------------------------------------------------------------
@@ -102,7 +104,7 @@ class OnPolicyRunner:
         self.recent_success.extend(d["recent_success"])
         self.history = list(d["history"])
         self.iteration, self.env_steps, self.elapsed_s = d["iteration"], d["env_steps"], d["elapsed_s"]
-        self.best = dict(d.get("best", {"success": -1.0, "iteration": 0}))
+        self.best = dict(d.get("best", NO_BEST))
         self.eval_streak = int(d.get("eval_streak", 0))
 
     def save(self, name: str = "latest") -> Path | None:
