@@ -80,6 +80,13 @@ def test_fraction_mixes_bank_and_home_starts_and_flags_them(trajectory_bank):
     _, _, _, _, info = env.step(torch.zeros(64, 18))
     assert torch.equal(info["bank_start"], torch.as_tensor(flags))
     env.close()
+    # A task that starts from its bank alone (insert and stir) has no other episodes: no flag, so
+    # that learners count its episodes (they once counted none).
+    env = mixline.make_env("coffee/grasp_lift", num_envs=4, seed=2, gripper="auto", state_bank=str(path))
+    env.reset()
+    _, _, _, _, info = env.step(torch.zeros(4, 18))
+    assert "bank_start" not in info and bool(env.task.bank_start.all())
+    env.close()
 
 
 def test_fraction_is_validated():

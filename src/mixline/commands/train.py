@@ -161,6 +161,8 @@ def run(args) -> int:
     if init is not None:
         runner.model.load_state_dict(init["model"])
         log(f"initialized from {args.init_from} (iteration {init['iteration']})")
+    elif ckpt is None and cfg.warm_start.episodes:
+        runner.clone_expert()
     if ckpt is not None:
         runner.load_state_dict(ckpt)
         if distributed.rank() > 0:  # the checkpoint holds rank 0's envs: the others start new episodes
@@ -204,6 +206,6 @@ def run(args) -> int:
                "heldout_best": runner.best["success"] if runner.best["success"] >= 0 else None,
                "policy_checkpoint": str(run_dir / "policy_checkpoint.pt"),
                "onnx": str(onnx) if onnx else None, "world_size": distributed.world_size(),
-               "ranks_in_sync": in_sync}
+               "ranks_in_sync": in_sync, "warm_start": runner.warm_start}
     print(json.dumps(summary))
     return 0 if reason != "interrupted" else 130

@@ -1,4 +1,4 @@
-"""Training configuration: `run`, `ppo`, `wait` and `env` sections, YAML presets, `--set` overrides.
+"""Training configuration: `run`, `ppo`, `wait`, `env` and `warm_start` sections, YAML presets, `--set` overrides.
 
 Presets live in mixline/configs/train/<preset>.yaml: a `defaults` block and optional per-task blocks under
 `tasks:` that override it. Every key is overridable from the command line as `section.key=value`
@@ -15,9 +15,10 @@ import yaml
 from mixline.algos.ppo import PPOConfig
 from mixline.algos.wait import WaitConfig, WaitPhase
 from mixline.config import ConfigError, apply_overrides, preset_dir, require
+from mixline.train.warm_start import WarmStartConfig
 
 PRESET_DIR = preset_dir("train")
-SECTIONS = ("run", "ppo", "wait", "env")
+SECTIONS = ("run", "ppo", "wait", "env", "warm_start")
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,7 @@ class TrainConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     wait: WaitConfig = field(default_factory=WaitConfig)
     env: dict = field(default_factory=dict)  # env overrides (validated when the env is built)
+    warm_start: WarmStartConfig = field(default_factory=WarmStartConfig)
     preset: str = ""
 
     def to_dict(self) -> dict:
@@ -105,7 +107,8 @@ def build(task: str, sections: dict, preset: str = "") -> TrainConfig:
     return TrainConfig(task=task, run=_section("run", RunConfig(), sections.get("run", {}) or {}),
                        ppo=_section("ppo", PPOConfig(), sections.get("ppo", {}) or {}),
                        wait=_section("wait", WaitConfig(), sections.get("wait", {}) or {}),
-                       env=dict(env), preset=preset)
+                       env=dict(env), preset=preset,
+                       warm_start=_section("warm_start", WarmStartConfig(), sections.get("warm_start", {}) or {}))
 
 
 def merge_sections(base: dict, over: dict) -> dict:

@@ -72,6 +72,18 @@ class OnPolicyRunner:
         self.heldout = None  # built at the first evaluation (an env of its own)
         self.best = dict(NO_BEST)  # the held-out best: checkpoints/best.pt
         self.eval_streak = 0  # evaluations in a row at or above run.eval_target
+        self.warm_start: dict | None = None  # what `clone_expert` did, if it ran
+
+    def clone_expert(self) -> dict:
+        """The `warm_start` section's behaviour cloning of the scripted expert (before iteration 1)."""
+        from mixline.train.warm_start import DEMO_SEED_OFFSET, clone_expert
+        if self.iteration:
+            raise RuntimeError("the warm start comes before the first iteration")
+        self.warm_start = clone_expert(self.model, self.cfg.task, self.cfg.env, self.cfg.warm_start,
+                                       self.cfg.run.seed + DEMO_SEED_OFFSET, self.device, self.log)
+        distributed.broadcast_module(self.model)
+        self.elapsed_s += self.warm_start["wall_s"]  # the stage's wall-clock includes its warm start
+        return self.warm_start
 
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -83,7 +95,7 @@ class OnPolicyRunner:
                 "reached": self.reached.clone(), "subgoal": None if self.subgoal is None else self.subgoal.clone(),
                 "recent_success": list(self.recent_success), "history": self.history,
                 "skipped_steps": self.ppo.skipped_steps, "cql": self.ppo.cql_state_dict(),
-                "best": dict(self.best), "eval_streak": self.eval_streak,
+                "best": dict(self.best), "eval_streak": self.eval_streak, "warm_start": self.warm_start,
                 "model_spec": {"obs_dim": self.env.obs_dim, "action_dim": self.env.action_dim,
                                "action_groups": dict(self.env.task.action_groups)}}
 
@@ -106,6 +118,7 @@ class OnPolicyRunner:
         self.iteration, self.env_steps, self.elapsed_s = d["iteration"], d["env_steps"], d["elapsed_s"]
         self.best = dict(d.get("best", NO_BEST))
         self.eval_streak = int(d.get("eval_streak", 0))
+        self.warm_start = d.get("warm_start")
 
     def save(self, name: str = "latest") -> Path | None:
         """Rank 0 writes; under torch.distributed the others' env states are not saved (a resumed

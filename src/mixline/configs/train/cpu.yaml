@@ -23,10 +23,16 @@ tasks:
     # The policy is selected, and the run stopped, by a held-out evaluation (64 home starts on a seed
     # of its own every 100 iterations (~50 s of training; an evaluation of time-outs costs ~7 s), 95%
     # twice in a row), not by the rolling training success.
+    # PPO starts from behaviour cloning of the scripted expert (512 episodes, noise 0.3 on the
+    # actions it sends, clean labels: train/warm_start.py). From a random policy, the joint-limited
+    # Panda's stage 1 had no held-out success in its first 2.7M env steps and 18.8% at best after
+    # 3.9M (seed 1); cloning alone gives 58/64 and PPO from it 64/64 after 100 iterations
+    # (docs/notebook/2026-12-18.md).
     run: {eval_every: 100, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
     ppo: {credit: per_arm}
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true, state_bank_fraction: 0.5}
     wait: {phases: []}
+    warm_start: {episodes: 512, noise: 0.3}
   # Stages 2 and 3 keep their objects in hand (the latch) and give each arm its own credit; they
   # are selected and stopped on held-out start states (run.eval_bank: the recipe builds it from the
   # previous stage's policy on a seed of its own; `mixline train --bank-from expert` from the expert).

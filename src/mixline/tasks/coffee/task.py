@@ -282,8 +282,10 @@ class CoffeeTask(Task):
         if c.gripper == "auto":
             self._grip_ready = self._gripper_ready(st)
             self._grip_stale.zero_()
-        if self.bank is not None:
-            extras["bank_start"] = self.bank_start.clone()  # learners leave these out of success rates
+        if self.bank is not None and c.state_bank_fraction < 1:
+            # starts along expert episodes mixed with the task's own: learners leave these out of
+            # success rates (a stage that starts from its bank alone has no other episodes to count)
+            extras["bank_start"] = self.bank_start.clone()
         extras.update({"failure": failure, "stage_reached": prog.stage_reached.clone(),
                        **{f"failure/{k}": v for k, v in fails.items()}})
         return StepResult(reward=reward, terminated=terminated, success=succeeded, terms=terms, extras=extras,

@@ -1,0 +1,103 @@
+"""Warm start by behaviour cloning of the scripted expert: it fits the actor to the expert's
+actions (and nothing else), is reproducible from the run seed, and is configured like any section."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mixline.config import ConfigError
+from mixline.train.config import make_config
+from mixline.train.runner import OnPolicyRunner
+from mixline.train.warm_start import DEMO_SEED_OFFSET, WarmStartConfig, demo_env_config, fit_actor
+
+SMOKE = ["run.num_envs=4", "ppo.horizon=8", "run.checkpoint_every=100", "wait=off", "ppo.shared=false",
+         "ppo.actor_per_arm=true"]
+WARM = ["warm_start.episodes=4", "warm_start.num_envs=4", "warm_start.epochs=25", "warm_start.batch=128",
+        "warm_start.noise=0.3"]
+
+
+def _runner(tmp_path, name, sets):
+    cfg = make_config("coffee/grasp_lift", "smoke", [*SMOKE, *sets])
+    return OnPolicyRunner(cfg, tmp_path / name, writer=False)
+
+
+def _critic_and_std(model) -> dict:
+    return {k: v.clone() for k, v in model.state_dict().items() if k.startswith(("critic.", "log_std"))}
+
+
+def test_fit_actor_learns_the_labels_and_leaves_critic_and_std(tmp_path):
+    r = _runner(tmp_path, "fit", ["run.max_iterations=1"])
+    try:
+        g = torch.Generator().manual_seed(0)
+        obs = torch.randn(2048, r.env.obs_dim, generator=g)
+        actions = torch.tanh(obs[:, : r.env.action_dim] * 0.7)  # a smooth function of the observation
+        before = _critic_and_std(r.model)
+        err0 = (r.model(obs) - actions).square().mean().item()
+        stats = fit_actor(r.model, obs, actions, WarmStartConfig(epochs=30, batch=256), seed=1)
+        err1 = (r.model(obs) - actions).square().mean().item()
+        assert err1 < 0.2 * err0, (err0, err1)
+        assert stats["mse_last"] < stats["mse_first"]
+        for k, v in before.items():  # only the actor changed
+            assert torch.equal(v, r.model.state_dict()[k]), k
+        assert torch.allclose(r.model.obs_norm.mean, obs.mean(0).to(r.model.obs_norm.mean.dtype), atol=0.05)
+    finally:
+        r.close()
+
+
+def test_clone_expert_is_reproducible_and_imitates_the_expert(tmp_path):
+    """Two runners with the same seed clone to the same parameters; the cloned policy is closer to
+    the expert's actions on fresh demonstration states than the random initial policy."""
+    from mixline.train.warm_start import collect_demonstrations
+    runners = [_runner(tmp_path, f"r{i}", ["run.max_iterations=1", *WARM]) for i in range(2)]
+    try:
+        cfg = runners[0].cfg
+        env_kw = demo_env_config(cfg.task, cfg.env)
+        from mixline.envs.registry import make_env
+        env = make_env(cfg.task, num_envs=4, seed=cfg.run.seed + 12345, **env_kw)
+        try:
+            obs, act, stats = collect_demonstrations(env, WarmStartConfig(episodes=4, noise=0.0), seed=3)
+        finally:
+            env.close()
+        assert stats["expert_success"] == 1.0 and stats["samples"] == obs.shape[0] > 100
+        err_random = (runners[0].model(obs) - act).square().mean().item()
+        info = [r.clone_expert() for r in runners]
+        assert info[0]["seed"] == cfg.run.seed + DEMO_SEED_OFFSET and info[0]["episodes"] == 4
+        assert info[0]["samples"] == info[1]["samples"] and info[0]["mse_last"] == info[1]["mse_last"]
+        for k, v in runners[0].model.state_dict().items():
+            assert torch.equal(v, runners[1].model.state_dict()[k]), k
+        err_cloned = (runners[0].model(obs) - act).square().mean().item()
+        assert err_cloned < 0.5 * err_random, (err_random, err_cloned)
+        assert runners[0].elapsed_s >= info[0]["wall_s"] > 0  # the stage's wall-clock counts it
+        runners[0].train()
+        with pytest.raises(RuntimeError, match="before the first iteration"):
+            runners[0].clone_expert()
+    finally:
+        for r in runners:
+            r.close()
+
+
+def test_demo_env_uses_the_tasks_own_starts():
+    kw = {"state_bank": "along.npz", "state_bank_fraction": 0.5, "compiled": True, "w_lift": 10.0}
+    assert demo_env_config("coffee/grasp_lift", kw) == {"w_lift": 10.0, "terminate_on_success": True,
+                                                        "truncate_on_success": False}
+    assert demo_env_config("coffee/insert", kw)["state_bank"] == "along.npz"
+
+
+def test_warm_start_config_errors():
+    with pytest.raises(ConfigError, match="warm_start.episodes"):
+        make_config("coffee/grasp_lift", "smoke", ["warm_start.episodes=-1"])
+    with pytest.raises(ConfigError, match="warm_start.noise"):
+        make_config("coffee/grasp_lift", "smoke", ["warm_start.noise=-0.1"])
+    cfg = make_config("coffee/grasp_lift", "cpu", ["warm_start.noise=0.1"])
+    assert cfg.warm_start.episodes == 512 and cfg.warm_start.noise == 0.1
+    assert make_config("coffee/grasp_lift", "smoke", []).warm_start.episodes == 0  # off unless a preset asks
+
+
+def test_warm_start_needs_an_expert(tmp_path):
+    cfg = make_config("locomotion/ant", "smoke", ["run.num_envs=2", "warm_start.episodes=2"])
+    r = OnPolicyRunner(cfg, tmp_path / "ant", writer=False)
+    try:
+        with pytest.raises(ConfigError, match="scripted expert"):
+            r.clone_expert()
+    finally:
+        r.close()
