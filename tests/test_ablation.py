@@ -96,6 +96,21 @@ def test_a_named_arm_trains_its_algo_with_its_overrides_in_its_own_folder(tmp_pa
     assert json.loads((tmp_path / "locomotion_ant" / "ppo" / "s0" / "config.json").read_text())["ppo"]["cql"] is False
 
 
+def test_seeds_start_where_asked_and_the_json_lists_every_run(tmp_path):
+    import json
+    out = tmp_path / "seeds.json"
+    args = ["ablation", "--tasks", "coffee/grasp_lift", "--algos", "ppo", "--seeds", "2", "--first-seed", "7",
+            "--preset", "smoke", "--out", str(tmp_path / "abl"), "--set", "run.num_envs=2", "--set",
+            "run.max_iterations=2", "--set", "ppo.horizon=4", "--eval-episodes", "2", "--quiet", "--json", str(out)]
+    assert main(args) == 0
+    d = json.loads(out.read_text())
+    assert [(r["seed"], r["arm"]) for r in d["runs"]] == [(7, "ppo"), (8, "ppo")]
+    for r in d["runs"]:
+        assert r["eval_episodes"] == 2 and 0.0 <= r["success"] <= 1.0 and r["iterations"] == 2
+        assert r["env_steps"] == 16 and r["wall_clock_s"] >= 0 and "train_success_rolling" in r
+    assert d["preset"] == "smoke" and d["provenance"]["cpus"] >= 1 and "--first-seed 7" in d["command"]
+
+
 def test_table_gives_the_final_tenth_mean_std_and_interval_over_seeds(tmp_path):
     import json
 

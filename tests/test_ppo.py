@@ -413,7 +413,9 @@ def _cpu_preset_updates(sets: list[str], updates: int = 2):
     """The cpu preset's model and PPO update on a synthetic coffee-shaped batch, `updates` times."""
     from mixline.bench.ppo_learner import ACTION_DIM, OBS_DIM, synthetic_storage
     from mixline.tasks.coffee.task import CoffeeTask
-    cfg = make_config("coffee/grasp_lift", "cpu", sets)
+    # the fixed learning rate of the from-scratch stages (insert, stir): an adaptive rate would shrink
+    # the second update below what `moved` checks
+    cfg = make_config("coffee/grasp_lift", "cpu", ["ppo.lr_schedule=fixed", *sets])
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
     model = cfg.ppo.build_model(OBS_DIM, ACTION_DIM, groups=CoffeeTask.action_groups)

@@ -101,3 +101,31 @@ def test_warm_start_needs_an_expert(tmp_path):
             r.clone_expert()
     finally:
         r.close()
+
+
+def test_after_a_warm_start_the_critic_learns_alone_first(tmp_path):
+    """warm_start.critic_iterations: those first iterations leave the actor and log-std bit for bit
+    (and an adaptive learning rate where it was); the critic moves; then the actor learns too. The
+    observation normalizer stays as the clone was fitted."""
+    r = _runner(tmp_path, "critic", ["run.max_iterations=3", *WARM, "warm_start.critic_iterations=2",
+                                     "ppo.lr_schedule=adaptive", "run.eval_every=100", "run.eval_episodes=2",
+                                     "env.episode_length=30"])
+    try:
+        info = r.clone_expert()
+        assert 0.0 <= info["heldout_success"] <= 1.0 and r.best["success"] < 0  # recorded, selects nothing
+        actor = {k: v.clone() for k, v in r.model.state_dict().items() if k.startswith(("actors.", "log_std"))}
+        critic = {k: v.clone() for k, v in r.model.state_dict().items() if k.startswith("critic.")}
+        lr = r.ppo.lr
+        norm = {k: v.clone() for k, v in r.model.obs_norm.state_dict().items()}
+        for _ in range(2):
+            r.train_iteration()
+        state = r.model.state_dict()
+        # the clone keeps the input statistics it was fitted with
+        assert all(torch.equal(v, r.model.obs_norm.state_dict()[k]) for k, v in norm.items())
+        assert actor and all(torch.equal(v, state[k]) for k, v in actor.items())
+        assert any(not torch.equal(v, state[k]) for k, v in critic.items())
+        assert r.ppo.lr == lr
+        r.train_iteration()
+        assert any(not torch.equal(v, r.model.state_dict()[k]) for k, v in actor.items())
+    finally:
+        r.close()

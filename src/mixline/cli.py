@@ -22,6 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what was asked, for the records commands write
     try:
         return int(args.run(args) or 0)
     except (ConfigError, FileNotFoundError) as err:  # user errors: one line, no traceback

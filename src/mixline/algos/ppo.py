@@ -163,8 +163,10 @@ class PPO:
         return gae(storage.rewards, storage.values, storage.dones, last_values, self.cfg.gamma, self.cfg.lam)
 
     def update(self, storage: RolloutStorage, advantages: torch.Tensor, returns: torch.Tensor,
-               generator: torch.Generator) -> dict[str, float]:
-        """Epochs × minibatches of gradient steps; returns mean losses and statistics."""
+               generator: torch.Generator, train_actor: bool = True) -> dict[str, float]:
+        """Epochs × minibatches of gradient steps; returns mean losses and statistics. With
+        `train_actor` false only the critic learns (the actor's loss terms weigh 0, so its gradients
+        and Adam moments stay exactly 0, and the learning rate is not adapted to a KL of 0)."""
         cfg, model = self.cfg, self.model
         vn = model.value_norm
         vn.update(returns.reshape(-1, model.value_dim))  # value targets in the (updated) normalized space
@@ -174,6 +176,7 @@ class PPO:
             data["advantages"] = (a - a.mean(0)) / (a.std(0) + 1e-8)
         data["target_n"], data["old_value_n"] = vn(data["returns"]), vn(data["values"])  # clip is inf
         self._old_log_std = model.log_std.detach().clone()  # the std the rollout sampled with
+        actor_weight = torch.ones((), device=data["obs"].device) * float(train_actor)
         total = data["obs"].shape[0]
         size = max(1, total // cfg.minibatches)
         rows: list[torch.Tensor] = []  # one row of STATS per minibatch step, read once at the end
@@ -182,10 +185,10 @@ class PPO:
             perm = torch.randperm(total, generator=generator, device=data["obs"].device)
             for start in range(0, size * cfg.minibatches, size):
                 mb = {k: v[perm[start:start + size]] for k, v in data.items()}
-                mb["old_log_std"] = self._old_log_std
+                mb["old_log_std"], mb["actor_weight"] = self._old_log_std, actor_weight
                 if cfg.cql:
                     mb["offline_obs"] = self._offline_states(generator)
-                row, ok = self._step(mb)
+                row, ok = self._step(mb, adapt=train_actor)
                 rows.append(row)
                 lrs.append(self.lr)
                 skipped += not ok
@@ -223,7 +226,8 @@ class PPO:
         entropy = (gaussian_entropy(log_std, mask)).mean()
         b = cfg.soft_bound
         bounds = ((((mu - b).clamp_min(0) ** 2 + (mu + b).clamp_max(0) ** 2) * mask).sum(-1) / active).mean()
-        loss = surrogate + cfg.value_coef * v_loss - cfg.entropy_coef * entropy + cfg.bounds_coef * bounds
+        actor_loss = surrogate - cfg.entropy_coef * entropy + cfg.bounds_coef * bounds
+        loss = mb["actor_weight"] * actor_loss + cfg.value_coef * v_loss
         gap = None
         if cfg.cql and mb.get("offline_obs") is not None:
             gap = value_n.mean() - model.heads(mb["offline_obs"])[1].mean()  # E_ρ V − E_D V (normalized)
@@ -236,11 +240,11 @@ class PPO:
         stats = torch.stack([surrogate, v_loss, entropy, bounds, kl, clip_frac]).detach()
         return loss, stats, gap
 
-    def _step(self, mb: dict[str, torch.Tensor]) -> tuple[torch.Tensor, bool]:
+    def _step(self, mb: dict[str, torch.Tensor], adapt: bool = True) -> tuple[torch.Tensor, bool]:
         """One gradient step; (its stats row, whether the step was applied)."""
         cfg, model = self.cfg, self.model
         loss, stats, gap = self._losses(mb)
-        if cfg.lr_schedule == "adaptive":  # the minibatch's KL before this step sets this step's rate
+        if cfg.lr_schedule == "adaptive" and adapt:  # the minibatch's KL before this step sets this step's rate
             kl = stats[self.STATS.index("ppo/kl")]
             if distributed.enabled():  # every rank adapts the learning rate identically
                 kl = distributed.mean_scalar(kl)

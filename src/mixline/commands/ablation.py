@@ -28,7 +28,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--algos", default="ppo,ppo_cql",
                    help="comma-separated arms, each ALGO (ppo, ppo_cql) or NAME=ALGO: a named variant with its own "
                         "--arm-set overrides and run folders (e.g. placebo=ppo_cql)")
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=int, default=3, help="training seeds per cell: --first-seed, +1, ...")
+    p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="extra training overrides for every run")
@@ -48,6 +49,10 @@ def add_parser(subparsers) -> None:
                    help="train nothing: curves and table of the finished runs (cells without one are left out; "
                         "--eval-episodes still evaluates finished runs that have no eval.json)")
     p.add_argument("--out", default="runs/ablation")
+    p.add_argument("--json", default=None, metavar="PATH",
+                   help="also write every run's figures (seed, evaluated success with its 95%% interval under "
+                        "'success', iterations, env steps, wall-clock, rolling training success) with the code "
+                        "version and machine to PATH")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
 
@@ -72,7 +77,7 @@ def run(args) -> int:
     wall: dict = {}
     for t in tasks:
         for a in arms:
-            for s in range(args.seeds):
+            for s in range(args.first_seed, args.first_seed + args.seeds):
                 d = out / t.replace("/", "_") / a / f"s{s}"
                 done = d / "done.json"
                 if args.report_only and not done.is_file():
@@ -111,8 +116,33 @@ def run(args) -> int:
     png = plot(runs, out / "ablation.png")
     md = table(runs, wall)
     atomic_write_text(out / "ablation.md", md + "\n")
+    if args.json:
+        atomic_write_text(Path(args.json), json.dumps(runs_json(runs, args), indent=1) + "\n")
     print(md if not args.quiet else json.dumps({"plot": str(png), "table": str(out / "ablation.md")}))
     return 0
+
+
+def runs_json(runs: dict, args) -> dict:
+    """Every finished run's figures: its done.json (training) and eval.json (final evaluation)."""
+    from mixline.report.ablation import EVAL_FILE
+    from mixline.train.provenance import current
+    rows = []
+    for task, cells in runs.items():
+        for arm, dirs in cells.items():
+            for d in dirs:
+                done = json.loads((d / "done.json").read_text())
+                ev = json.loads((d / EVAL_FILE).read_text()) if (d / EVAL_FILE).is_file() else {}
+                cfg = json.loads((d / "config.json").read_text()) if (d / "config.json").is_file() else {}
+                rows.append({"task": task, "arm": arm, "seed": cfg.get("run", {}).get("seed"), "run_dir": str(d),
+                             "success": ev.get("success_rate"), "success_ci95": ev.get("success_ci95"),
+                             "eval_episodes": ev.get("episodes"), "eval_seed": ev.get("seed"),
+                             "eval_failures": ev.get("failures"), "stop": done.get("stop"),
+                             "iterations": done.get("iterations"), "env_steps": done.get("env_steps"),
+                             "wall_clock_s": done.get("wall_clock_s"),
+                             "train_success_rolling": done.get("rolling_success"),
+                             "heldout_best": done.get("heldout_best"), "warm_start": done.get("warm_start")})
+    return {"command": "mixline " + " ".join(args.argv), "preset": args.preset, "provenance": current(),
+            "runs": rows}
 
 
 def parse_arms(spec: str) -> dict[str, str]:

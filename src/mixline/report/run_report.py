@@ -109,7 +109,7 @@ def write_report_json(pipe) -> Path:
                      "env_steps": t.get("env_steps"), "wall_s": t.get("wall_clock_s"), "stop": t.get("stop"),
                      "heldout_best": t.get("heldout_best"), "selected_iteration": t.get("selected_iteration"),
                      "final": _success(res.get(f"{k + 1}_eval_{s}")), "retries": t.get("retries", 0),
-                     "attempts": t.get("attempts", [])}
+                     "attempts": t.get("attempts", []), "warm_start": t.get("warm_start")}
     c = res.get("4_collect", {})
     offline = {}
     for algo in r.offline_algos:

@@ -83,6 +83,11 @@ class OnPolicyRunner:
                                        self.cfg.run.seed + DEMO_SEED_OFFSET, self.device, self.log)
         distributed.broadcast_module(self.model)
         self.elapsed_s += self.warm_start["wall_s"]  # the stage's wall-clock includes its warm start
+        if self.cfg.run.eval_every:  # what the clone alone achieves (recorded; it selects nothing)
+            t0 = time.perf_counter()
+            self.warm_start["heldout_success"] = self._heldout_success()
+            self.elapsed_s += time.perf_counter() - t0
+            self.log(f"warm start: held-out success of the clone {self.warm_start['heldout_success']:.3f}")
         return self.warm_start
 
     # -- checkpoints ------------------------------------------------------------------------
@@ -205,9 +210,13 @@ class OnPolicyRunner:
         t1 = time.perf_counter()
         torch.set_num_threads(self._learn_threads())
         adv, ret = self.ppo.returns(self.storage, ro["last_values"])
-        stats = self.ppo.update(self.storage, adv, ret, self.generator)
+        # after a warm start the critic learns alone first: advantages from an untrained critic
+        # took the cloned policy apart within 40 iterations (docs/notebook/2026-12-18.md)
+        train_actor = self.warm_start is None or self.iteration >= self.cfg.warm_start.critic_iterations
+        stats = self.ppo.update(self.storage, adv, ret, self.generator, train_actor=train_actor)
         self.ppo.remember(self.storage.obs)  # CQL+PPO without a dataset: D = earlier rollouts
-        self.model.obs_norm.update(self.storage.obs)  # the next rollout and update see the new statistics
+        if self.warm_start is None:  # a cloned actor keeps the input statistics it was fitted with
+            self.model.obs_norm.update(self.storage.obs)  # the next rollout and update see the new statistics
         t2 = time.perf_counter()
         self.iteration += 1
         self.env_steps += self.storage.horizon * self.env.num_envs * distributed.world_size()
@@ -261,14 +270,9 @@ class OnPolicyRunner:
     # -- held-out evaluation ----------------------------------------------------------------
     def _evaluate_heldout(self, record: dict) -> None:
         """Evaluates the current policy on the held-out starts (in `record`); keeps the best."""
-        from mixline.train.heldout import HeldOutEval
         r = self.cfg.run
         t0 = time.perf_counter()
-        torch.set_num_threads(1)
-        if self.heldout is None:
-            self.heldout = HeldOutEval(self.cfg, self.device, self.env.backend.num_threads)
-        success = distributed.broadcast_object(self.heldout.success(self.model, self.wait.state_dict())
-                                               if distributed.is_main() else None)
+        success = self._heldout_success()
         self.eval_streak = self.eval_streak + 1 if r.eval_target and success >= r.eval_target else 0
         spent = time.perf_counter() - t0
         self.elapsed_s += spent  # wall-clock budgets include the evaluations
@@ -279,6 +283,14 @@ class OnPolicyRunner:
         record["eval/best"] = self.best["success"]
         self.log(f"iteration {self.iteration}: held-out success {success:.3f} (best {self.best['success']:.3f} "
                  f"at {self.best['iteration']})")
+
+    def _heldout_success(self) -> float:
+        from mixline.train.heldout import HeldOutEval
+        torch.set_num_threads(1)
+        if self.heldout is None:
+            self.heldout = HeldOutEval(self.cfg, self.device, self.env.backend.num_threads)
+        return distributed.broadcast_object(self.heldout.success(self.model, self.wait.state_dict())
+                                            if distributed.is_main() else None)
 
     def selected_state(self) -> dict:
         """The policy the run stands for: the held-out best when evaluations ran, else the last."""

@@ -28,9 +28,10 @@ class WarmStartConfig:
     batch: int = 512
     lr: float = 1e-3
     num_envs: int = 64
+    critic_iterations: int = 0  # first PPO iterations after the warm start that train the critic only
 
     def validate(self) -> None:
-        for key in ("episodes",):
+        for key in ("episodes", "critic_iterations"):
             require(getattr(self, key) >= 0, f"config key 'warm_start.{key}' must be >= 0, got {getattr(self, key)}")
         for key in ("epochs", "batch", "num_envs"):
             require(getattr(self, key) >= 1, f"config key 'warm_start.{key}' must be >= 1, got {getattr(self, key)}")

@@ -29,10 +29,13 @@ tasks:
     # 3.9M (seed 1); cloning alone gives 58/64 and PPO from it 64/64 after 100 iterations
     # (docs/notebook/2026-12-18.md).
     run: {eval_every: 100, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
-    ppo: {credit: per_arm}
+    ppo: {credit: per_arm, lr_schedule: adaptive, lr: 1.0e-4}
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true, state_bank_fraction: 0.5}
     wait: {phases: []}
-    warm_start: {episodes: 512, noise: 0.3}
+    # The critic learns alone for the first 30 iterations, and the learning rate follows the KL
+    # (target 0.008): with an untrained critic and the fixed rate (KL 0.03-0.05 per update) PPO took
+    # the clone apart on seed 1 (held-out 3% at iteration 100).
+    warm_start: {episodes: 512, noise: 0.3, critic_iterations: 30}
   # Stages 2 and 3 keep their objects in hand (the latch) and give each arm its own credit; they
   # are selected and stopped on held-out start states (run.eval_bank: the recipe builds it from the
   # previous stage's policy on a seed of its own; `mixline train --bank-from expert` from the expert).
