@@ -129,3 +129,28 @@ def test_after_a_warm_start_the_critic_learns_alone_first(tmp_path):
         assert any(not torch.equal(v, r.model.state_dict()[k]) for k, v in actor.items())
     finally:
         r.close()
+
+
+def test_successes_only_keeps_the_successful_episodes_pairs():
+    """Same seed, same episodes: successes_only keeps a subset of the pairs (those of episodes that
+    ended in success; an episode still running when the quota is met has not) and drops the failed
+    episodes' pairs."""
+    from mixline.envs.registry import make_env
+    from mixline.train.warm_start import collect_demonstrations
+    kw = demo_env_config("coffee/grasp_lift", {"gripper": "auto"})
+    got = {}
+    for noise in (0.0, 1.5):
+        for only in (False, True):
+            env = make_env("coffee/grasp_lift", num_envs=4, seed=4, **kw)
+            try:
+                got[noise, only] = collect_demonstrations(env, WarmStartConfig(episodes=4, noise=noise,
+                                                                               successes_only=only), seed=3)
+            finally:
+                env.close()
+    clean, kept = got[0.0, False], got[0.0, True]
+    assert clean[2]["expert_success"] == 1.0 and 0 < kept[2]["samples"] <= clean[2]["samples"]
+    assert bool((kept[0][:, None] == clean[0][None]).all(-1).any(1).all())  # a subset of the same pairs
+    noisy_all, noisy_ok = got[1.5, False], got[1.5, True]
+    assert noisy_all[2]["expert_success"] < 1.0  # the noise makes some episodes fail
+    assert 0 <= noisy_ok[2]["samples"] < noisy_all[2]["samples"]
+    assert noisy_ok[2]["successes_only"] and not noisy_all[2]["successes_only"]

@@ -29,6 +29,7 @@ class WarmStartConfig:
     lr: float = 1e-3
     num_envs: int = 64
     critic_iterations: int = 0  # first PPO iterations after the warm start that train the critic only
+    successes_only: bool = False  # clone only the demonstrations that ended in success
 
     def validate(self) -> None:
         for key in ("episodes", "critic_iterations"):
@@ -40,34 +41,60 @@ class WarmStartConfig:
 
 
 class _Recorder:
-    """Acts with the expert plus noise; keeps (observation, clean expert action) pairs."""
+    """Acts with the expert plus noise; keeps (observation, clean expert action) pairs and, per
+    pair, which episode of which env it belongs to and whether that episode succeeded."""
 
     def __init__(self, env, expert, noise: float, generator: torch.Generator):
         self.env, self.expert, self.noise, self.generator = env, expert, noise, generator
         self.obs: list[torch.Tensor] = []
         self.actions: list[torch.Tensor] = []
+        self.episode_of: list[torch.Tensor] = []  # (N,) each env's running episode index, per step
+        self.episode = torch.zeros(env.num_envs, dtype=torch.long)
+        self.succeeded: set[tuple[int, int]] = set()  # (env, episode) pairs that ended in success
 
     def act(self) -> torch.Tensor:
         a = self.expert.act()
         self.obs.append(self.env.last_obs.clone())
         self.actions.append(a.clone())
+        self.episode_of.append(self.episode.clone())
         if not self.noise:
             return a
         eps = torch.randn(a.shape, generator=self.generator, device=a.device)
         return (a + self.noise * eps).clamp(-1.0, 1.0)
 
+    def on_step(self, step: int) -> None:
+        info = self.env.last_info
+        if step == 0 or info is None or "episode" not in info:
+            return
+        ep = info["episode"]
+        for i, ok in zip(ep["env_ids"].tolist(), ep["success"].tolist()):
+            if ok:
+                self.succeeded.add((i, int(self.episode[i])))
+        self.episode[ep["env_ids"].cpu()] += 1
+
+    def successful(self) -> torch.Tensor:
+        """(steps × N,) bool: the pairs from episodes that ended in success."""
+        ids = torch.arange(self.env.num_envs)
+        return torch.cat([torch.tensor([(int(i), int(e)) in self.succeeded for i, e in zip(ids, eps)])
+                          for eps in self.episode_of])
+
 
 def collect_demonstrations(env, cfg: WarmStartConfig, seed: int) -> tuple[torch.Tensor, torch.Tensor, dict]:
-    """(observations, expert actions, stats) from `cfg.episodes` noisy expert episodes on `env`."""
+    """(observations, expert actions, stats) from `cfg.episodes` noisy expert episodes on `env`
+    (with `cfg.successes_only`, only the pairs of the episodes that succeeded)."""
     from mixline.control.expert import CoffeeExpert
     from mixline.evaluation import run_episodes
 
     rec = _Recorder(env, CoffeeExpert(env), cfg.noise, torch.Generator(device=env.device).manual_seed(seed))
     t0 = time.perf_counter()
-    run = run_episodes(env, rec, cfg.episodes)
+    run = run_episodes(env, rec, cfg.episodes, on_step=rec.on_step)
     obs, actions = torch.cat(rec.obs), torch.cat(rec.actions)
+    if cfg.successes_only:
+        keep = rec.successful().to(obs.device)
+        obs, actions = obs[keep], actions[keep]
     stats = {"episodes": run.episodes, "expert_success": sum(run.success) / max(1, run.episodes),
-             "samples": int(obs.shape[0]), "collect_s": round(time.perf_counter() - t0, 1)}
+             "samples": int(obs.shape[0]), "successes_only": cfg.successes_only,
+             "collect_s": round(time.perf_counter() - t0, 1)}
     return obs, actions, stats
 
 
