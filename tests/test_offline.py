@@ -154,7 +154,9 @@ def test_torchrun_two_cpu_ranks_train_offline_on_shards_in_sync(tmp_path):
                            "-m", "mixline", "offline", "--dataset", str(path), "--preset", "smoke", "--run-dir",
                            str(run), "--quiet", "--set", "run.updates=6", "--set", "run.log_every=3"],
                           capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    # the ranks' own errors come first, torchrun's summary last: show both (an intermittent SIGABRT
+    # of one rank under heavy load, seen twice on 2026-12-18, had only the summary)
+    assert proc.returncode == 0, proc.stderr[:4000] + "\n...\n" + proc.stderr[-1500:]
     summaries = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
     assert len(summaries) == 1 and summaries[0]["world_size"] == 2 and summaries[0]["ranks_in_sync"] is True
     hist = [json.loads(x) for x in (run / "history.jsonl").read_text().splitlines()]

@@ -183,7 +183,9 @@ def test_torchrun_two_cpu_ranks_keep_identical_models(tmp_path):
                            "-m", "mixline", "train", "--preset", "smoke", "--run-dir", str(run_dir), "--quiet",
                            "--set", "run.num_envs=2", "--set", "run.max_iterations=3", "--set", "ppo.horizon=4"],
                           capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    # the ranks' own errors come first, torchrun's summary last: show both (an intermittent SIGABRT
+    # of one rank under heavy load, seen twice on 2026-12-18, had only the summary)
+    assert proc.returncode == 0, proc.stderr[:4000] + "\n...\n" + proc.stderr[-1500:]
     summaries = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
     assert len(summaries) == 1  # rank 0 reports; the other rank stays quiet
     s = summaries[0]
