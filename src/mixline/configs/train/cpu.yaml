@@ -39,23 +39,16 @@ tasks:
   # Stages 2 and 3 keep their objects in hand (the latch) and give each arm its own credit; they
   # are selected and stopped on held-out start states (run.eval_bank: the recipe builds it from the
   # previous stage's policy on a seed of its own; `mixline train --bank-from expert` from the expert).
-  # Both start from a clone of the expert too (as stage 1, with its PPO settings), of the episodes
-  # that succeeded only and with less action noise: insert needs millimetres at the rim (noise 0.3:
-  # the expert solved 58% and its clone nothing; noise 0.1: the clone alone 58/64 held-out) and the
-  # stir test breaks on pushes (noise 0.1: 4.7% expert success; 0.03: the clone alone 55/64)
-  # (docs/notebook/2026-12-18.md).
-  coffee/insert:
+  # Stages 2 and 3 still start PPO from a random policy. Their clones alone solve the held-out starts
+  # (insert 64/64 with noise 0.1 and successes_only), but PPO from them learned to hover the spoon at
+  # the cup's entry point (insert_approach 0.5 -> 2.2 per step, depth flat) and fell to 3% held-out
+  # by iteration 200 (docs/notebook/2026-12-18.md): the reward, not the start, needs fixing first.
+  coffee/insert: &later_stage
     run: {eval_every: 100, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
-    ppo: {credit: per_arm, lr_schedule: adaptive, lr: 1.0e-4}
+    ppo: {credit: per_arm}
     env: {<<: *coffee_env, auto_hold: true}
     wait: {phases: []}
-    warm_start: {episodes: 512, noise: 0.1, successes_only: true, critic_iterations: 30}
-  coffee/stir:
-    run: {eval_every: 100, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
-    ppo: {credit: per_arm, lr_schedule: adaptive, lr: 1.0e-4}
-    env: {<<: *coffee_env, auto_hold: true}
-    wait: {phases: []}
-    warm_start: {episodes: 512, noise: 0.03, successes_only: true, critic_iterations: 30}
+  coffee/stir: *later_stage
   # The whole task with stage 1's env settings, so (d) learns the same task the chained stage
   # policies, the dataset and the offline policies are evaluated on.
   coffee/full:
