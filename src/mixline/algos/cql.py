@@ -180,8 +180,8 @@ class CQLConfig:
     # term blind (docs/notebook/2026-12-17-and-before.md); algo cql has no such term
     bc_weight: float = 1.0
     # a' of the Bellman target: a sample of π(s') (CQL's), or π's deterministic action (see
-    # docs/RESULTS.md: on data from deterministic policies the CQL term pushes sampled actions down
-    # and the sampled backup then drags Q down with them)
+    # docs/notebook/2026-12-17-and-before.md: on data from deterministic policies the CQL term pushes sampled
+    # actions down and the sampled backup then drags Q down with them)
     backup: Literal["sample", "mean"] = "sample"
     reward_scale: float = 0.01  # as PPO's: coffee/full pays up to ~70 per step (stage offsets)
     max_grad_norm: float = 0.0  # 0 = no clipping

@@ -31,7 +31,7 @@ class ActorCritic(nn.Module):
     observation and producing its group's columns. An arm whose dims are masked out of the loss
     (locked by wait training) then gets no gradient at all, so training one arm cannot overwrite
     what another has learned (with one actor MLP for all 18 actions it does: measured in
-    docs/RESULTS.md).
+    docs/notebook/2026-12-17-and-before.md).
 
     `credit` (optional): action columns per value output. Each value column k then estimates the
     return of reward k, and PPO trains the log-probability of credit group k's columns on advantage

@@ -17,7 +17,7 @@ zero in expectation: α′ does not grow and only the minibatch noise of the gap
 Credit (`credit: per_arm`): the env reports each arm's share of the reward (info["group_reward"]),
 the critic has one value per arm, GAE runs per arm, and each arm's log-probability ratio is clipped
 and weighted by its own advantage: the surrogate is the sum of one PPO objective per arm. With one
-team reward an arm's advantage carries the other arm's luck (measured in docs/RESULTS.md).
+team reward an arm's advantage carries the other arm's luck (measured in docs/notebook/2026-12-17-and-before.md).
 """
 from __future__ import annotations
 
@@ -232,7 +232,8 @@ class PPO:
         if cfg.cql and mb.get("offline_obs") is not None:
             gap = value_n.mean() - model.heads(mb["offline_obs"])[1].mean()  # E_ρ V − E_D V (normalized)
             # Only a violated constraint pushes V by default: nothing fits V on D's states, so the linear
-            # Lagrangian α′·(gap − τ) has no minimum in V(D); with expert D it ran off (docs/RESULTS.md).
+            # Lagrangian α′·(gap − τ) has no minimum in V(D); with expert D it ran off
+            # (docs/notebook/2026-12-17-and-before.md).
             excess = gap - cfg.cql_target
             loss = loss + self.log_alpha_prime.detach().exp() * (
                 excess.clamp_min(0.0) if cfg.cql_penalty == "violation" else excess)

@@ -12,7 +12,7 @@ STAGE_CHAIN = {"coffee/insert": "grasp_lift", "coffee/stir": "insert"}
 TRAJECTORY_BANK_EPISODES = 128  # grasp_lift: ~47 states each (every 4th step of ~190)
 # grasp_lift: every state of the expert's final approach (an arm within 6 cm, not yet holding), the
 # rest every 4th. With the approach as sparse as the rest (1.3% of the starts with the cup arm within
-# 2 cm), the cup arm of 3 of 5 such runs never learned to close in from 2-6 cm (docs/RESULTS.md)
+# 2 cm), the cup arm of 3 of 5 such runs never learned to close in from 2-6 cm (docs/notebook/2026-12-17-and-before.md)
 TRAJECTORY_BANK_NEAR_EVERY = 1
 
 

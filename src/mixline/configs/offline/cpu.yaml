@@ -1,9 +1,10 @@
-# 2 CPU cores (sizes measured: docs/RESULTS.md). The reference critics/actor [256,128,64] ELU with
+# 2 CPU cores (sizes measured: docs/notebook/2026-12-17-and-before.md).
+# The reference critics/actor [256,128,64] ELU with
 # 10 sampled actions cost ~4 updates/s here (REFERENCE §3b); 4 sampled actions and a 256 batch keep
 # the reference network at 13-15 updates/s. On data from the near-deterministic stage policies:
 # the deterministic backup (the sampled one drags Q down), a BC term after the warm start (without
 # it, algo cql, the policy leaves the data: 0/64; the recipe's CQL+BC is algo cql_bc), a small initial temperature (α = 1 widened the policy at
-# once), BC's measured learning rate 1e-3, and 24k updates (12k: 77%, 24k: 92%; docs/RESULTS.md).
+# once), BC's measured learning rate 1e-3, and 24k updates (12k: 77%, 24k: 92%; docs/notebook/2026-12-17-and-before.md).
 defaults:
   run: {updates: 24000, log_every: 100, checkpoint_every: 1000, max_minutes: 75}
   cql: {batch_size: 256, num_actions: 4, actor_lr: 1.0e-3, bc_steps: 2000, backup: mean, init_alpha: 0.01}

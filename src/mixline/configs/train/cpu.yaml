@@ -1,4 +1,4 @@
-# Tuned for a 2-core CPU (measured: docs/RESULTS.md). 64 envs keep both physics threads busy;
+# Tuned for a 2-core CPU (measured: docs/notebook/2026-12-17-and-before.md). 64 envs keep both physics threads busy;
 # a 32-step horizon gives an update every ~0.5 s; 4 minibatches x 5 epochs. The env's scoring and
 # the PPO loss and rollout policy are compiled (torch.compile, ~30 s once per run): 0.51 -> 0.41 s
 # per iteration in an interleaved A/B (docs/notebook/2026-12-18.md), same learning within float32
@@ -11,14 +11,14 @@ defaults:
 tasks:
   coffee/grasp_lift:
     # Per-arm credit, the grasp_pose term, lift weight 10 and the auto gripper's latch (auto_hold):
-    # docs/training.md and docs/RESULTS.md (runs table).
+    # docs/training.md and docs/notebook/2026-12-17-and-before.md (runs table).
     # Wait training here is the in-episode rule (an arm holding its lifted object keeps still until
     # the other has lifted its own); sequential arm phases cost the 90-minute budget twice over.
     # Half the episodes start from states along scripted-expert episodes (built by `mixline train`,
     # every state of the final approach, every 4th of the rest): from the home pose alone the cup
     # arm learned no lift in any of 8 runs of 2.2-2.6M steps since 2026-12-16 (it settles 5-6 cm
     # beside the cup). With the bank stage 1 was solved in 1 of 3 seeds, with the dense approach
-    # in 2 of 3 (within 3.4M steps; docs/RESULTS.md). Success rates and the
+    # in 2 of 3 (within 3.4M steps; docs/notebook/2026-12-17-and-before.md). Success rates and the
     # stop rule count home starts only.
     # The policy is selected, and the run stopped, by a held-out evaluation (64 home starts on a seed
     # of its own every 100 iterations (~50 s of training; an evaluation of time-outs costs ~7 s), 95%
@@ -55,14 +55,16 @@ tasks:
     ppo: {credit: per_arm}
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true}
     wait: {phases: []}
-  # Gymnasium locomotion (issue 7): 1M env steps = 489 iterations of 64 x 32 (measured: docs/RESULTS.md).
+  # Gymnasium locomotion (issue 7): 1M env steps = 489 iterations of 64 x 32
+  # (measured: docs/notebook/2026-12-17-and-before.md).
   locomotion/humanoid: &locomotion
     run: {max_iterations: 489, max_minutes: 0, stop_success: 0}
     ppo: {init_log_std: 0.0, epochs: 10, minibatches: 8, reward_scale: 0.1}
     wait: {phases: []}
   # Ant pays 0.5·|a|² per step against a healthy reward of 1: with the initial std of 1 the control
   # cost alone (~2 per step) outweighs staying alive, so ending an episode early pays (return 111-144
-  # at 1M steps, 2 seeds); with std e^-1 the cost starts at ~0.5 and the ant walks (docs/RESULTS.md).
+  # at 1M steps, 2 seeds); with std e^-1 the cost starts at ~0.5 and the ant walks
+  # (docs/notebook/2026-12-17-and-before.md).
   locomotion/ant:
     <<: *locomotion
     ppo: {init_log_std: -1.0, epochs: 10, minibatches: 8, reward_scale: 0.1}

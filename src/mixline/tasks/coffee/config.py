@@ -95,7 +95,8 @@ class CoffeeConfig:
     w_insert_depth: float = 4.0
     w_cup_upright: float = 1.0
     w_stir_inside: float = 2.0  # stage 3
-    w_stir_progress: float = 60.0  # 20 left PPO holding the spoon still in the cup (docs/RESULTS.md)
+    # 20 left PPO holding the spoon still in the cup (docs/notebook/2026-12-17-and-before.md)
+    w_stir_progress: float = 60.0
     w_stir_force: float = -1.0
     w_stir_streak: float = 4.0
     w_cup_still: float = -5.0

@@ -35,7 +35,7 @@ NEAR = 0.02  # the finger term's full scale applies within this TCP-to-grasp-sit
 FAR_SCALE = 0.1  # ... and a tenth of it outside (the reference jumps ×100; see docs/tasks.md)
 # m/s: tangential tip speed counted by stir_progress; ~1.5x the expert's stir (1 cm circle, 2 s per
 # turn). At 0.3, PPO stirred ever faster (8 cm/s) and broke the stir on pushes and lost finger
-# contact (docs/RESULTS.md); faster than this pays nothing more.
+# contact (docs/notebook/2026-12-17-and-before.md); faster than this pays nothing more.
 STIR_SPEED_CLIP = 0.05
 CUP_SPEED_CLIP = 1.0  # m/s
 FORCE_EXCESS_CLIP = 5.0  # multiples of stir_max_force
@@ -94,7 +94,7 @@ def reach(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     the grasp sites) and its 6 cm step (0.95 vs 0.99), so alone it gives PPO nothing to climb there.
     With reach_lever > 0 a turned hand counts as farther away: by distance alone, a cup hand rolled
     45° at 2.5 cm (one pad over the rim, so it can never close around the cup) out-paid an aligned
-    one at 5 cm, and stage-1 runs settled there (docs/RESULTS.md)."""
+    one at 5 cm, and stage-1 runs settled there (docs/notebook/2026-12-17-and-before.md)."""
     e = st.grip_distance
     if cfg.reach_lever:
         e = e + cfg.reach_lever * _axis_angles(st).sum(-1)
@@ -249,7 +249,7 @@ def insert_depth(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     the cup's floor (not under the cup) and with the cup upright as success needs (< upright_deg).
     Starting at the entry point, where insert_approach peaks, it outweighs approach's loss all the
     way down (counting from the rim left a dip in which PPO hovered); without the upright gate PPO
-    tilted the cup 20-40 degrees to get the spoon in (docs/RESULTS.md)."""
+    tilted the cup 20-40 degrees to get the spoon in (docs/notebook/2026-12-17-and-before.md)."""
     p = st.tip_local
     ok = ((_radial(st) < scene.CUP_INNER_R) & (p[:, 2] > 2 * scene.CUP_BOTTOM_HALF)
           & success.cup_upright(st, cfg.upright_deg))
@@ -281,7 +281,7 @@ def stir_streak(st: CoffeeState, cfg, ctx) -> torch.Tensor:
     """Turns swept without a break, what success counts, as a fraction of stir_turns (up to 1): a
     stir broken by a hard push or by leaving the cup starts again from 0, and so does this pay.
     stir_progress alone pays a broken stir as well as an unbroken one (measured: PPO stirred at
-    the expert's speed with 0.3% success, docs/RESULTS.md)."""
+    the expert's speed with 0.3% success, docs/notebook/2026-12-17-and-before.md)."""
     turns = ctx.get("stir_turns") if ctx else None
     if turns is None:
         return torch.zeros(st.tip_local.shape[0], dtype=st.tip_local.dtype, device=st.tip_local.device)
@@ -350,7 +350,7 @@ STAGE_TERMS = (
     ("distance", "reach", "rotation", "around", "grasp_pose", "finger", "lift"),
     ("held", "insert_approach", "insert_xy", "insert_align", "insert_depth", "cup_upright"),
     # insert_depth again: stir_inside alone is a step with no slope back, and PPO pulled the spoon
-    # out of the cup within the first 100 iterations (docs/RESULTS.md)
+    # out of the cup within the first 100 iterations (docs/notebook/2026-12-17-and-before.md)
     ("held", "insert_depth", "stir_inside", "stir_progress", "stir_streak", "stir_force", "cup_still", "cup_upright"),
 )
 COMMON_TERMS = ("action", "collision", "fall", "cup_tilt")
@@ -414,7 +414,7 @@ def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = 
     also each arm's reward: its own terms plus half of each scene term.
 
     The terms are stacked and weighted in a few batched ops (a handful of small torch ops per term
-    cost more than the physics they score, docs/RESULTS.md)."""
+    cost more than the physics they score, docs/notebook/2026-12-17-and-before.md)."""
     ctx = ctx or {}
     multi = len(stages) > 1  # a stage task works on one stage only: no mask
     groups = [(STAGE_TERMS[k], stage == k if multi else None) for k in stages] + [(COMMON_TERMS, None)]
