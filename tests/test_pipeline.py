@@ -178,3 +178,13 @@ def test_init_from_starts_training_from_the_given_policy(tmp_path, capsys):
     assert main(["train", "--task", "coffee/full", "--preset", "smoke", "--run-dir", str(tmp_path / "c"), "--quiet",
                  *small, "--init-from", str(a / "policy_checkpoint.pt")]) == 2  # another task's policy: refused
     assert "holds a coffee/grasp_lift policy, not coffee/full" in capsys.readouterr().err
+
+
+def test_the_report_names_what_each_stages_ppo_started_from():
+    from mixline.report.run_report import _start
+    warm = {"warm_start": {"episodes": 512, "noise": 0.3, "heldout_success": 0.984}}
+    assert _start(warm) == "clone of the scripted expert (512 episodes, noise 0.3; clone alone 0.984 held-out)"
+    no_eval = {"warm_start": {"episodes": 8, "noise": 0.1}}
+    assert _start(no_eval) == "clone of the scripted expert (8 episodes, noise 0.1)"
+    assert _start({"given": "x/policy_checkpoint.pt"}) == "given"
+    assert _start({"warm_start": None}) == "random policy"

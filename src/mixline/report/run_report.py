@@ -51,15 +51,16 @@ def write_report(pipe) -> Path:
             plots[algo] = plot_offline(out / "offline" / algo, out / f"{algo}_losses.png")
     lines = [f"# Mixline run: {out}", "",
              f"Recipe: {json.dumps({k: v for k, v in vars(r).items()}, default=str)}", "",
-             "## Stages (PPO)", "", "| stage | iterations | env steps | wall-clock (s) | stop | start bank |",
-             "|---|---|---|---|---|---|"]
+             "## Stages (PPO)", "",
+             "| stage | PPO starts from | iterations | env steps | wall-clock (s) | stop | start bank |",
+             "|---|---|---|---|---|---|---|"]
     for k, s in enumerate(stage_dirs):
         t = res.get(f"{k + 1}_train_{s}", {})
         bank = res.get(f"{k}_bank_for_{s}", {}) if k else {}
         src = (f"{bank.get('source')} ({bank.get('policy_rows')} rows from the policy)" if bank else
                f"given: `{t['given']}`" if t.get("given") else "home pose" if not k else "")
-        lines.append(f"| {s} | {t.get('iterations')} | {t.get('env_steps')} | {t.get('wall_clock_s')} | "
-                     f"{t.get('stop')} | {src} |")
+        lines.append(f"| {s} | {_start(t)} | {t.get('iterations')} | {t.get('env_steps')} | "
+                     f"{t.get('wall_clock_s')} | {t.get('stop')} | {src} |")
     fallbacks = [b for k, b in res.items() if "_bank_for_" in k and b.get("source") != "policy"]
     if fallbacks:
         lines += ["", f"**{len(fallbacks)} start bank(s) came from the scripted expert** because the previous "
@@ -94,6 +95,17 @@ def _success(r: dict | None) -> dict | None:
         return None
     return {"success": r["success_rate"], "success_ci95": r["success_ci95"], "episodes": r["episodes"],
             "seed": r.get("seed")}
+
+
+def _start(train: dict) -> str:
+    """What a stage's PPO started from: a BC warm start (with the clone's own held-out figure), a
+    given policy, or a random policy."""
+    w = train.get("warm_start")
+    if w:
+        held = w.get("heldout_success")
+        return (f"clone of the scripted expert ({w['episodes']} episodes, noise {w['noise']}"
+                + (f"; clone alone {held:.3f} held-out" if held is not None else "") + ")")
+    return "given" if train.get("given") else "random policy"
 
 
 def write_report_json(pipe) -> Path:
