@@ -176,7 +176,7 @@ class PPO:
             data["advantages"] = (a - a.mean(0)) / (a.std(0) + 1e-8)
         data["target_n"], data["old_value_n"] = vn(data["returns"]), vn(data["values"])  # clip is inf
         self._old_log_std = model.log_std.detach().clone()  # the std the rollout sampled with
-        actor_weight = torch.ones((), device=data["obs"].device) * float(train_actor)
+        actor_weight = torch.tensor(float(train_actor), device=data["obs"].device)
         total = data["obs"].shape[0]
         size = max(1, total // cfg.minibatches)
         rows: list[torch.Tensor] = []  # one row of STATS per minibatch step, read once at the end

@@ -124,13 +124,11 @@ def fit_actor(model, obs: torch.Tensor, actions: torch.Tensor, cfg: WarmStartCon
 
 
 def demo_env_config(task: str, env_cfg: dict) -> dict:
-    """The training env's config for the demonstrations: the task's own starts (stage 1 from home,
-    stages 2 and 3 from the training bank, no starts along expert episodes), episodes ending at
-    success, no compiled step (a one-off collection does not repay the compilation)."""
-    kw = {k: v for k, v in env_cfg.items() if k not in ("state_bank_fraction", "compiled", "group_rewards")}
-    if task.split("/")[-1] not in ("insert", "stir"):
-        kw.pop("state_bank", None)
-    return {**kw, "terminate_on_success": True, "truncate_on_success": False}
+    """The training env's config for the demonstrations: as the held-out evaluation's (the task's
+    own starts, no training aids, episodes ending at success), but stages 2 and 3 start from the
+    training bank."""
+    from mixline.train.heldout import heldout_env_config
+    return heldout_env_config(task, env_cfg, env_cfg.get("state_bank", ""))
 
 
 def clone_expert(model, task: str, env_cfg: dict, cfg: WarmStartConfig, seed: int, device="cpu", log=None) -> dict:
