@@ -188,3 +188,15 @@ def test_the_report_names_what_each_stages_ppo_started_from():
     assert _start(no_eval) == "clone of the scripted expert (8 episodes, noise 0.1)"
     assert _start({"given": "x/policy_checkpoint.pt"}) == "given"
     assert _start({"warm_start": None}) == "random policy"
+
+
+def test_a_step_stopped_by_a_signal_ends_the_run_with_one_resumable_line(monkeypatch):
+    """Stage training and offline learning save and exit 130 on SIGTERM: the recipe then stops with a
+    one-line message naming the step, not a traceback; a finished step's result passes through."""
+    from mixline import pipeline
+    from mixline.config import ConfigError
+    monkeypatch.setattr(pipeline, "_cli", lambda argv, interruptible=False: {"stop": "interrupted"})
+    with pytest.raises(ConfigError, match="offline learning in runs/x was interrupted.*same mixline run command"):
+        pipeline._resumable(["offline"], "offline learning in runs/x")
+    monkeypatch.setattr(pipeline, "_cli", lambda argv, interruptible=False: {"stop": "done", "updates": 3})
+    assert pipeline._resumable(["offline"], "offline learning in runs/x") == {"stop": "done", "updates": 3}

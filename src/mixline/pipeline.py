@@ -135,6 +135,15 @@ def _cli(argv: list[str], interruptible: bool = False) -> dict:
         return json.loads(text.splitlines()[-1])
 
 
+def _resumable(argv: list[str], what: str) -> dict:
+    """`_cli(argv)` for a step that saves and exits 130 on a signal: then one line, resumable."""
+    res = _cli(argv, interruptible=True)
+    if res.get("stop") == "interrupted":
+        raise ConfigError(f"{what} was interrupted (checkpoint saved); run the same mixline run command "
+                          "again to continue")
+    return res
+
+
 class Pipeline:
     def __init__(self, recipe: RunRecipe, out, log=print, preset: str = "", overrides: tuple = ()):
         self.r, self.out, self.log = recipe, Path(out), log
@@ -165,11 +174,7 @@ class Pipeline:
             sets = [x for kv in self.r.train_sets.get(task.split("/")[-1], []) for x in ("--set", kv)]
             argv = ["train", "--task", task, "--preset", self.r.train_preset, "--run-dir", str(run_dir),
                     "--quiet", "--set", f"run.seed={self.r.seed if seed is None else seed}", *sets, *extra]
-        res = _cli(argv, interruptible=True)
-        if res.get("stop") == "interrupted":  # a signal stopped it after saving: one line, resumable
-            raise ConfigError(f"training of {task} in {run_dir} was interrupted (checkpoint saved); run the "
-                              "same mixline run command again to continue")
-        return res
+        return _resumable(argv, f"training of {task} in {run_dir}")
 
     def _train_stage(self, stage: str, run_dir: Path, extra: list[str]) -> dict:
         """A stage trained to its held-out target: a stalled run is continued from the best policy so
@@ -294,7 +299,7 @@ class Pipeline:
                     if (run_dir / "checkpoints" / "latest.pt").exists() else
                     ["offline", "--dataset", str(dataset), "--algo", algo, "--preset", r.offline_preset,
                      "--run-dir", str(run_dir), "--quiet", "--set", f"run.seed={seeds['offline']}", *sets])
-            self.step(f"5_offline_{algo}", lambda a=argv: _cli(a))
+            self.step(f"5_offline_{algo}", lambda a=argv, d=run_dir: _resumable(a, f"offline learning in {d}"))
         if r.baseline:
             budget = sum(a["env_steps"] for k, s in enumerate(STAGES)  # every attempt of every stage
                          for a in self.results[f"{k + 1}_train_{s}"].get("attempts",
