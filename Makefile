@@ -24,8 +24,10 @@ run: install
 test: install
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -m pytest -q
 
-# ruff with the rule sets in pyproject.toml (CI runs it before the tests)
+# ruff with the rule sets in pyproject.toml, and the layer contracts of DESIGN.md (import-linter,
+# [tool.importlinter] in pyproject.toml); CI runs both before the tests
 lint: install
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks tools
+	$(BIN)/lint-imports
 
 .PHONY: install run test lint

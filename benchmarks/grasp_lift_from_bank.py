@@ -23,7 +23,7 @@ BINS = ("far > 6 cm", "2-6 cm", "< 2 cm", "holding", "lifted")
 
 def start_bins(st, lift_height: float) -> torch.Tensor:
     """(N, 2 arms) index into BINS of each arm's situation."""
-    from mixline.control.expert import NEAR_GRASP
+    from mixline.control.banks import NEAR_GRASP
     d = st.grip_distance
     b = torch.where(d > NEAR_GRASP, 0, torch.where(d > 0.02, 1, 2))
     b = torch.where(st.held, 3, b)

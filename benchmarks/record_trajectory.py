@@ -23,7 +23,7 @@ ENV = dict(gripper="auto", truncate_on_success=True, w_grasp_pose=4.0, w_lift=10
 
 def record(out: str, env_overrides: dict, steps: int = 120, n: int = 16) -> None:
     import mixline
-    from mixline.train.export import load_policy
+    from mixline.train.actor import load_policy
     env = mixline.make_env("coffee/grasp_lift", n, seed=0, num_threads=1, **{**ENV, **env_overrides})
     policy, _, _ = load_policy(POLICY)
     g = torch.Generator().manual_seed(0)

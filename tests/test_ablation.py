@@ -36,7 +36,7 @@ def test_smoke_ablation_trains_every_cell_and_reports(tmp_path, monkeypatch, cap
 
 
 def test_overrides_reach_only_their_task_and_algo():
-    from mixline.commands.ablation import run_overrides
+    from mixline.workflows.ablation import run_overrides
     tasks, algos = ["locomotion/ant", "coffee/grasp_lift"], {"ppo": "ppo", "ppo_cql": "ppo_cql"}
     o = run_overrides(["run.num_envs=2"], ["coffee/grasp_lift:run.max_iterations=9"],
                       ["coffee/grasp_lift=data/expert"], tasks, algos)
@@ -50,14 +50,14 @@ def test_overrides_reach_only_their_task_and_algo():
 @pytest.mark.parametrize("task_sets, datasets", [(["humanoid:run.seed=1"], []), (["ant"], []),
                                                  ([], ["coffee/grasp_lift"]), ([], ["walker=x"])])
 def test_overrides_for_a_task_not_ablated_or_malformed_are_refused(task_sets, datasets):
-    from mixline.commands.ablation import run_overrides
     from mixline.config import ConfigError
+    from mixline.workflows.ablation import run_overrides
     with pytest.raises(ConfigError, match="must be --(task-set|dataset)"):
         run_overrides([], task_sets, datasets, ["locomotion/ant", "coffee/grasp_lift"], {"ppo": "ppo"})
 
 
 def test_named_arms_get_their_own_overrides_and_the_dataset_of_their_algo():
-    from mixline.commands.ablation import parse_arms, run_overrides
+    from mixline.workflows.ablation import parse_arms, run_overrides
     arms = parse_arms("ppo, ppo_cql,placebo=ppo_cql")
     assert arms == {"ppo": "ppo", "ppo_cql": "ppo_cql", "placebo": "ppo_cql"}
     o = run_overrides(["run.num_envs=2"], [], ["coffee/grasp_lift=data/expert"], ["coffee/grasp_lift"], arms,
@@ -70,16 +70,16 @@ def test_named_arms_get_their_own_overrides_and_the_dataset_of_their_algo():
 
 @pytest.mark.parametrize("spec", ["ppo,sac", "a=ppo,a=ppo_cql", "ppo,ppo", "bad name=ppo", " , "])
 def test_malformed_or_repeated_arms_are_refused(spec):
-    from mixline.commands.ablation import parse_arms
     from mixline.config import ConfigError
+    from mixline.workflows.ablation import parse_arms
     with pytest.raises(ConfigError, match="--algos"):
         parse_arms(spec)
 
 
 @pytest.mark.parametrize("item", ["other:ppo.lr=1", "placebo", "placebo:ppo.lr"])
 def test_an_arm_set_for_an_unknown_arm_or_without_a_value_is_refused(item):
-    from mixline.commands.ablation import run_overrides
     from mixline.config import ConfigError
+    from mixline.workflows.ablation import run_overrides
     with pytest.raises(ConfigError, match="must be --arm-set ARM:KEY=VALUE"):
         run_overrides([], [], [], ["locomotion/ant"], {"placebo": "ppo_cql"}, [item])
 
@@ -129,9 +129,11 @@ def test_table_gives_the_final_tenth_mean_std_and_interval_over_seeds(tmp_path):
 
 
 def test_an_interrupted_run_is_not_recorded_as_finished(tmp_path, monkeypatch):
-    import mixline.commands.train
-    # what `mixline train` returns when SIGINT/SIGTERM stopped it (saved, resumable)
-    monkeypatch.setattr(mixline.commands.train, "run", lambda args: 130)
+    import types
+
+    import mixline.workflows.training
+    # what training returns when SIGINT/SIGTERM stopped it (saved, resumable)
+    monkeypatch.setattr(mixline.workflows.training, "train", lambda spec: types.SimpleNamespace(stop="interrupted"))
     args = ["ablation", "--tasks", "ant", "--algos", "ppo", "--seeds", "1", "--out", str(tmp_path), "--quiet"]
     assert main(args) == 130
     assert not (tmp_path / "locomotion_ant" / "ppo" / "s0" / "done.json").exists()

@@ -9,7 +9,8 @@ import torch
 import mixline
 from mixline.cli import main
 from mixline.config import ConfigError
-from mixline.control.expert import CoffeeExpert, build_trajectory_bank
+from mixline.control.banks import build_trajectory_bank
+from mixline.control.expert import CoffeeExpert
 from mixline.data.state_bank import StateBank
 from mixline.evaluation import run_episodes, save_success_bank
 
@@ -41,7 +42,7 @@ def test_trajectory_bank_holds_states_along_successful_expert_episodes(trajector
 
 
 def test_near_every_keeps_the_final_approach_denser(tmp_path):
-    from mixline.control.expert import in_final_approach
+    from mixline.control.banks import in_final_approach
 
     def approach_share(near_every):
         path = tmp_path / f"b{near_every}.npz"

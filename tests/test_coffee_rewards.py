@@ -10,10 +10,11 @@ import torch
 
 import mixline
 from mixline.config import ConfigError
-from mixline.control.grasp import grasp_frame, grasp_waypoints
+from mixline.control.grasp import grasp_waypoints
 from mixline.sim import scene
 from mixline.tasks.coffee import rewards as R
 from mixline.tasks.coffee import success
+from mixline.tasks.coffee.frames import grasp_frame
 
 H, RIN = scene.CUP_HEIGHT, scene.CUP_INNER_R
 

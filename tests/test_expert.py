@@ -10,17 +10,9 @@ import torch
 
 import mixline
 from mixline.cli import main
-from mixline.control.expert import (
-    CoffeeExpert,
-    PandaKinematics,
-    rot_exp,
-    rot_log,
-    run_episodes,
-    save_success_bank,
-    solve_pose_ik,
-    wilson_interval,
-)
+from mixline.control.expert import CoffeeExpert, PandaKinematics, rot_exp, rot_log, solve_pose_ik
 from mixline.data.state_bank import StateBank
+from mixline.evaluation import run_episodes, save_success_bank, wilson_interval
 from mixline.sim import scene
 from mixline.sim.franka import Q_MAX, Q_MIN
 from mixline.sim.kinematics import panda_fk

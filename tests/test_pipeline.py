@@ -85,7 +85,7 @@ def test_run_with_given_stage_policies_skips_their_training(tmp_path, monkeypatc
 
 def test_stage_policies_folder_without_policies_is_a_clear_error(tmp_path):
     from mixline.config import ConfigError
-    from mixline.pipeline import Pipeline, RunRecipe
+    from mixline.workflows.recipe import Pipeline, RunRecipe
     with pytest.raises(ConfigError, match="no <stage>/policy_checkpoint.pt"):
         Pipeline(RunRecipe(stage_policies=str(tmp_path)), tmp_path / "run").run()
 
@@ -111,7 +111,7 @@ def test_partial_stage_policies_train_the_missing_stages(tmp_path, monkeypatch, 
 
 def test_run_set_overrides_reach_recipe_training_and_offline():
     from mixline.config import ConfigError
-    from mixline.pipeline import RunRecipe, with_overrides
+    from mixline.workflows.recipe import RunRecipe, with_overrides
     r = with_overrides(RunRecipe(), ["collect_episodes=32", "train.ppo.lr=1e-4", "offline.run.updates=50"])
     assert r.collect_episodes == 32 and r.offline_sets == ("run.updates=50",)
     assert all(r.train_sets[s] == ["ppo.lr=1e-4"] for s in ("grasp_lift", "insert", "stir"))
@@ -123,11 +123,11 @@ def test_run_set_overrides_reach_recipe_training_and_offline():
 
 def _scripted_training(monkeypatch, heldout: list):
     """Pipeline._train replaced by a script of held-out results, one per attempt; returns its calls."""
-    from mixline.pipeline import Pipeline
+    from mixline.workflows.recipe import Pipeline
     calls, results = [], iter(heldout)
 
-    def fake(self, task, run_dir, extra, seed=None):
-        calls.append({"run_dir": run_dir, "extra": list(extra), "seed": seed})
+    def fake(self, task, run_dir, sets, seed=None, init_from=None):
+        calls.append({"run_dir": run_dir, "sets": list(sets), "seed": seed, "init_from": init_from})
         return {"stop": "max_minutes", "iterations": 10, "env_steps": 100, "wall_clock_s": 1.0,
                 "heldout_best": next(results)}
     monkeypatch.setattr(Pipeline, "_train", fake)
@@ -135,20 +135,20 @@ def _scripted_training(monkeypatch, heldout: list):
 
 
 def test_a_stalled_stage_is_retried_from_its_best_policy_with_a_fresh_seed(tmp_path, monkeypatch):
-    from mixline.pipeline import Pipeline, RunRecipe
+    from mixline.workflows.recipe import Pipeline, RunRecipe
     calls = _scripted_training(monkeypatch, [0.5, 0.7, 0.93])
     pipe = Pipeline(RunRecipe(seed=4, stage_target=0.9, stage_retries=2), tmp_path, log=lambda m: None)
     res = pipe._train_stage("grasp_lift", tmp_path / "train" / "grasp_lift", [])
     assert res["retries"] == 2 and res["heldout_best"] == 0.93
     assert res["run_dir"] == str(tmp_path / "train" / "grasp_lift-retry2")
     assert [c["seed"] for c in calls] == [None, 10_004, 20_004]  # the first: the recipe's own seed
-    assert calls[1]["extra"][-2:] == ["--init-from", str(tmp_path / "train" / "grasp_lift" / "policy_checkpoint.pt")]
-    assert calls[2]["extra"][-1] == str(tmp_path / "train" / "grasp_lift-retry1" / "policy_checkpoint.pt")
+    assert calls[1]["init_from"] == str(tmp_path / "train" / "grasp_lift" / "policy_checkpoint.pt")
+    assert calls[2]["init_from"] == str(tmp_path / "train" / "grasp_lift-retry1" / "policy_checkpoint.pt")
     assert [a["heldout_best"] for a in res["attempts"]] == [0.5, 0.7, 0.93]
 
 
 def test_a_stage_that_stays_below_target_stops_the_recipe_with_a_message(tmp_path, monkeypatch):
-    from mixline.pipeline import Pipeline, RunRecipe, StageFailed
+    from mixline.workflows.recipe import Pipeline, RunRecipe, StageFailed
     _scripted_training(monkeypatch, [0.5, 0.6])
     pipe = Pipeline(RunRecipe(stage_target=0.9, stage_retries=1), tmp_path, log=lambda m: None)
     with pytest.raises(StageFailed, match=r"stage insert: held-out success 0.600 is below stage_target 0.9 after 1 "
@@ -193,10 +193,12 @@ def test_the_report_names_what_each_stages_ppo_started_from():
 def test_a_step_stopped_by_a_signal_ends_the_run_with_one_resumable_line(monkeypatch):
     """Stage training and offline learning save and exit 130 on SIGTERM: the recipe then stops with a
     one-line message naming the step, not a traceback; a finished step's result passes through."""
-    from mixline import pipeline
     from mixline.config import ConfigError
-    monkeypatch.setattr(pipeline, "_cli", lambda argv, interruptible=False: {"stop": "interrupted"})
+    from mixline.workflows.offline import OfflineResult
+    from mixline.workflows.recipe import _resumable
+
+    def result(stop):
+        return OfflineResult(run_dir="runs/x", algo="bc", stop=stop, updates=3, wall_clock_s=1.0, dataset="d")
     with pytest.raises(ConfigError, match="offline learning in runs/x was interrupted.*same mixline run command"):
-        pipeline._resumable(["offline"], "offline learning in runs/x")
-    monkeypatch.setattr(pipeline, "_cli", lambda argv, interruptible=False: {"stop": "done", "updates": 3})
-    assert pipeline._resumable(["offline"], "offline learning in runs/x") == {"stop": "done", "updates": 3}
+        _resumable(result("interrupted"), "offline learning in runs/x")
+    assert _resumable(result("done"), "offline learning in runs/x")["updates"] == 3

@@ -26,7 +26,7 @@ def bank_file(tmp_path_factory):
     for _ in range(15):
         env.step(torch.rand(3, 18, generator=g) * 0.6 - 0.3)
     path = tmp_path_factory.mktemp("bank") / "stage1_end.npz"
-    env.task.save_bank([0, 2], path, info={"source": "test"})
+    StateBank.from_env(env, [0, 2], info={"source": "test"}).save(path)
     states, targets = env.get_physics_state([0, 2]), env.task.targets[[0, 2]].clone()
     env.close()
     return path, states, targets

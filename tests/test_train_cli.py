@@ -74,7 +74,7 @@ def test_eval_reports_and_exports(smoke_run, tmp_path, capsys):
     assert res["env_config"]["gripper"] == "auto"  # the env config it was trained with
     # the TorchScript file runs without mixline's classes and matches the model's mean action
     scripted = torch.jit.load(res["export"]["torchscript"])
-    from mixline.train.export import load_policy
+    from mixline.train.actor import load_policy
     policy, _, _ = load_policy(smoke_run)
     obs = torch.randn(5, 74)
     assert torch.allclose(scripted(obs), policy(obs), atol=1e-6)

@@ -46,7 +46,7 @@ def rss_bytes() -> int:
 
 def _banks(folder: Path, num_envs: int, seed: int, log) -> dict[str, str]:
     """Start banks for insert and stir from the scripted expert (stir starts where insert succeeds)."""
-    from mixline.control.expert import build_bank
+    from mixline.control.banks import build_bank
     grasp = folder / "insert_start.npz"
     build_bank("grasp_lift", grasp, num_envs, num_envs, seed, log)
     stir = folder / "stir_start.npz"

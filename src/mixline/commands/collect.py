@@ -4,17 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-import time
-from pathlib import Path
 
-from mixline.commands.common import check_episode_args
 from mixline.config import ConfigError
-
-STAGES = ("grasp_lift", "insert", "stir")
-# Stage-task keys of a policy's training env config that do not carry over to the full task.
-STAGE_ONLY_KEYS = ("stage", "episode_length", "state_bank", "state_bank_fraction", "truncate_on_success",
-                   "terminate_on_success", "num_threads")
 
 
 def add_parser(subparsers) -> None:
@@ -54,95 +45,30 @@ def add_parser(subparsers) -> None:
     p.set_defaults(run=run)
 
 
-def _policy_paths(items: list[str], needed: bool) -> dict[str, str]:
+def _policy_paths(items: list[str]) -> dict[str, str]:
     out = {}
     for item in items:
         stage, sep, path = item.partition("=")
-        if not sep or stage not in STAGES:
-            raise ConfigError(f"--policy takes STAGE=CHECKPOINT with STAGE one of {STAGES}, got {item!r}")
+        if not sep or not stage:
+            raise ConfigError(f"--policy takes STAGE=CHECKPOINT, got {item!r}")
         out[stage] = path
-    if needed and set(out) != set(STAGES):
-        raise ConfigError(f"--source policies/mixed needs --policy for every stage {STAGES}; missing "
-                          f"{sorted(set(STAGES) - set(out))}")
-    if not needed and out:
-        raise ConfigError("--policy is for --source policies or mixed")
     return out
 
 
 def run(args) -> int:
-    check_episode_args(args)
-    if args.switch_delay < 0:
-        raise ConfigError(f"--switch-delay must be >= 0, got {args.switch_delay}")
-    if args.noise_scale < 0:
-        raise ConfigError(f"--noise-scale must be >= 0, got {args.noise_scale}")
-    if args.noise_scale > 0 and args.source == "expert":
-        raise ConfigError("--noise-scale is for --source policies or mixed")
-    if not 0.0 <= args.expert_fraction <= 1.0:
-        raise ConfigError(f"--expert-fraction must be in [0, 1], got {args.expert_fraction}")
-    paths = _policy_paths(args.policies, args.source != "expert")
-    import torch
-
-    from mixline.control.expert import CoffeeExpert
-    from mixline.data.collect import ExpertSource, Mixed, StageChain, collect
-    from mixline.data.dataset import write_dataset
-    from mixline.envs.registry import make_env
-    from mixline.train.actor import LoadedPolicy
     from mixline.train.config import parse_sets
-
-    t_start = time.perf_counter()
-    torch.set_num_threads(1)
+    from mixline.workflows.collect import CollectSpec, collect_dataset
     sets = parse_sets(args.sets)
     if set(sets) - {"env"}:
         raise ConfigError("collect --set takes env.KEY=VALUE only")
-    loaded = {stage: LoadedPolicy(path) for stage, path in paths.items()}
-    # Success ends an episode as a truncation: the dataset's episodes stop where the task is done,
-    # and the success step is a time-out (bootstrapped), not a terminal with no future reward.
-    env_kw = {"truncate_on_success": True}
-    if loaded:
-        env_kw.update({k: v for k, v in loaded["grasp_lift"].env.items() if k not in STAGE_ONLY_KEYS})
-    env_kw.update(sets.get("env", {}))
-    env = make_env("coffee/full", num_envs=args.num_envs, seed=args.seed, num_threads=args.threads, **env_kw)
-    try:
-        gen = torch.Generator(device=env.device).manual_seed(args.seed + 104729)
-        actors = [loaded[stage].actor(env, noise_scale=args.noise_scale, generator=gen) for stage in STAGES] \
-            if loaded else []
-        if args.source == "expert":
-            actor = ExpertSource(CoffeeExpert(env))
-        elif args.source == "policies":
-            actor = StageChain(env, actors, args.switch_delay)
-        else:
-            actor = Mixed(env, CoffeeExpert(env), StageChain(env, actors, args.switch_delay),
-                          round(args.expert_fraction * args.num_envs))
-        bar = None
-        if not args.quiet:
-            from tqdm import tqdm
-            bar = tqdm(total=args.episodes, unit="ep", dynamic_ncols=True, file=sys.stderr,
-                       desc=f"collect {args.source}")
-        episodes, summary = collect(env, actor, args.episodes, args.seed,
-                                    progress=(lambda k: bar.update(k - bar.n)) if bar else None)
-        if bar is not None:
-            bar.close()
-        sources = ["expert"] if args.source == "expert" else (
-            [f"policy:{s}" for s in STAGES] + (["expert"] if args.source == "mixed" else []))
-        dataset_id = args.dataset_id or f"mixline/coffee-full/{args.source}-v0"
-        out = Path(args.out) if args.out else Path("runs/datasets") / dataset_id
-        env_config = {**env_kw, "episode_length": env.episode_length}
-        meta = {"command": "mixline " + " ".join(sys.argv[1:]), "source": args.source, "seed": args.seed,
-                "num_envs": args.num_envs, "policies": paths, "noise_scale": args.noise_scale,
-                "switch_delay": args.switch_delay, "expert_fraction":
-                args.expert_fraction if args.source == "mixed" else None, "summary": summary,
-                "source_ids": {"expert": 0, "grasp_lift": 1, "insert": 2, "stir": 3}}
-        write_dataset(out, dataset_id, episodes, "coffee/full", env_config, env.obs_dim, env.action_dim, sources,
-                      meta, overwrite=args.overwrite)
-    finally:
-        env.close()
-    result = {"dataset": str(out), "dataset_id": dataset_id, **summary, "source": args.source, "seed": args.seed,
-              "noise_scale": args.noise_scale,
-              "total_wall_clock_s": round(time.perf_counter() - t_start, 2)}
-    table = (f"{result['episodes']} episodes ({result['transitions']} transitions) from {args.source}, "
-             f"seed {args.seed}: "
-             f"success {100 * result['success_rate']:.1f}%, stage reached {result['stage_reached_counts']}, "
-             f"mean length {result['mean_length']:.1f}\ndataset {out} (id {dataset_id}), "
-             f"{result['total_wall_clock_s']:.1f} s")
-    print(json.dumps(result, indent=2) if args.json else table)
+    r = collect_dataset(CollectSpec(
+        source=args.source, policies=_policy_paths(args.policies), noise_scale=args.noise_scale,
+        switch_delay=args.switch_delay, expert_fraction=args.expert_fraction, episodes=args.episodes,
+        num_envs=args.num_envs, seed=args.seed, env=sets.get("env", {}), out=args.out, dataset_id=args.dataset_id,
+        overwrite=args.overwrite, threads=args.threads, command="mixline " + " ".join(args.argv), quiet=args.quiet))
+    table = (f"{r.episodes} episodes ({r.transitions} transitions) from {r.source}, seed {r.seed}: "
+             f"success {100 * r.success_rate:.1f}%, stage reached {r.stage_reached_counts}, "
+             f"mean length {r.mean_length:.1f}\ndataset {r.dataset} (id {r.dataset_id}), "
+             f"{r.total_wall_clock_s:.1f} s")
+    print(json.dumps(r.to_dict(), indent=2) if args.json else table)
     return 0

@@ -7,7 +7,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from mixline.commands.common import check_episode_args, result_table, video_recorder
+from mixline.commands.common import check_episode_args, result_table
 from mixline.config import ConfigError
 
 STAGE_TASKS = ("coffee/grasp_lift", "coffee/insert", "coffee/stir", "coffee/full")
@@ -49,15 +49,11 @@ def run(args) -> int:
 
     import torch
 
-    from mixline.control.expert import (
-        PREVIOUS_STAGE,
-        CoffeeExpert,
-        build_bank,
-        run_episodes,
-        save_success_bank,
-        summarize,
-    )
+    from mixline.control.banks import PREVIOUS_STAGE, build_bank
+    from mixline.control.expert import CoffeeExpert
     from mixline.envs.registry import make_env
+    from mixline.evaluation import run_episodes, save_success_bank, summarize
+    from mixline.report.video import video_recorder
 
     torch.set_num_threads(1)  # the expert's tensors are small; leave the cores to the physics threads
 

@@ -5,8 +5,7 @@ import argparse
 from pathlib import Path
 
 from mixline.config import ConfigError
-
-FRAME_SKIP = 2  # render every 2nd control step: 60 Hz control -> 30 fps video
+from mixline.report.video import FRAME_SKIP
 
 
 def add_parser(subparsers) -> None:

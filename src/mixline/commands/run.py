@@ -36,7 +36,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     import dataclasses
 
-    from mixline.pipeline import Pipeline, RunRecipe, with_overrides
+    from mixline.workflows.recipe import Pipeline, RunRecipe, with_overrides
     recipe = with_overrides(RunRecipe.load(args.preset), args.sets)
     if args.stage_policies:
         recipe = dataclasses.replace(recipe, stage_policies=args.stage_policies)

@@ -2,28 +2,17 @@
 waypoints (pre-grasp, grasp, lifted) for an arm. Used by tests now and by the scripted expert."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
 from mixline.control.ik import solve_ik
 from mixline.sim import scene
 from mixline.sim.franka import Q_MAX, Q_MIN
+from mixline.tasks.coffee.frames import grasp_frame
 
 ARM_OF = {"spoon": 0, "cup": 1}
 BASES = (np.array(scene.SPOON_BASE), np.array(scene.CUP_BASE))
 HOMES = (np.array(scene.SPOON_ARM_HOME), np.array(scene.CUP_ARM_HOME))
-
-
-def grasp_frame(obj: str) -> np.ndarray:
-    """TCP orientation (columns: TCP x, y, z in world) for grasping `obj` at rest."""
-    if obj == "spoon":  # straight down, fingers closing across the handle
-        return np.diag([1.0, -1.0, -1.0])
-    a = math.radians(60)  # cup: pitched 60 deg down, fingers closing horizontally
-    z = np.array([math.cos(a), 0, -math.sin(a)])
-    y = np.array([0, -1.0, 0])
-    return np.column_stack([np.cross(y, z), y, z])
 
 
 def arm_ik(arm: int, q_start: np.ndarray, tcp_pos: np.ndarray, rot: np.ndarray) -> np.ndarray:

@@ -81,7 +81,10 @@ class StateBank:
                 raise ConfigError(f"state bank '{path}' was saved for another model (bank vs model: {diff})")
         return bank
 
-    def sample(self, n: int, generator) -> np.ndarray:
-        """Indices of `n` rows drawn uniformly with replacement (torch generator for reproducibility)."""
+    @classmethod
+    def from_env(cls, env, env_ids, info: dict | None = None) -> StateBank:
+        """The current physics states and joint targets of `env_ids` of a coffee env."""
         import torch
-        return torch.randint(len(self), (n,), generator=generator, device=generator.device).cpu().numpy()
+        ids = torch.as_tensor(env_ids).reshape(-1)
+        return cls(env.backend.get_state(ids), env.task.targets[ids.to(env.task.device)].cpu().numpy(),
+                   model_signature(env.mj_model), info or {})

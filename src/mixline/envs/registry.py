@@ -14,8 +14,13 @@ def _make_coffee(stage: str):
 
         cfg = apply_overrides(CoffeeConfig(), {**STAGE_DEFAULTS[stage], **overrides}, where="env config")
         model = build_coffee_model(PhysicsOptions(timestep=cfg.control_dt / cfg.substeps))
+        starts = None
+        if cfg.state_bank:  # read and checked against the model here: the task takes arrays
+            from mixline.data.state_bank import StateBank
+            bank = StateBank.load(cfg.state_bank, model)
+            starts = (bank.states, bank.targets)
         backend = _backend(model, num_envs, cfg.substeps, cfg.num_threads, device, sim)
-        return BatchedEnv(CoffeeTask(cfg, backend), backend, seed=seed, name=f"coffee/{stage}")
+        return BatchedEnv(CoffeeTask(cfg, backend, starts), backend, seed=seed, name=f"coffee/{stage}")
     return factory
 
 

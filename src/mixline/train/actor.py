@@ -4,7 +4,26 @@ from __future__ import annotations
 
 import torch
 
+from mixline.algos.ppo import PPOConfig
 from mixline.algos.wait import WaitConfig, WaitSchedule, current_subgoal
+from mixline.train import checkpoint
+from mixline.train.config import TrainConfig
+from mixline.train.export import DeterministicPolicy, policy_dims
+
+
+def load_model(ckpt: dict):
+    """The ActorCritic of a training checkpoint (in eval mode)."""
+    cfg = TrainConfig.from_dict(ckpt["config"])
+    spec = ckpt["model_spec"]
+    model = PPOConfig.build_model(cfg.ppo, spec["obs_dim"], spec["action_dim"], groups=spec.get("action_groups"))
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), cfg
+
+
+def load_policy(path) -> tuple[DeterministicPolicy, TrainConfig, dict]:
+    ckpt = checkpoint.load(path, policy_ok=True)
+    model, cfg = load_model(ckpt)
+    return DeterministicPolicy(model).eval(), cfg, ckpt
 
 
 class PolicyActor:
@@ -43,12 +62,6 @@ def wait_schedule(env, cfg, ckpt: dict, rule: str = "auto") -> WaitSchedule:
                         env.device)
 
 
-def policy_dims(policy) -> tuple[int, int]:
-    """(obs_dim, action_dim) of a PPO DeterministicPolicy (wrapping its model) or an offline actor."""
-    m = policy if hasattr(policy, "obs_dim") else policy.model
-    return m.obs_dim, m.action_dim
-
-
 def check_policy_fits(env, policy, name: str) -> int:
     """The observation entries the policy reads: all of the env's, or its task's base entries when
     the env appends extras after them (a stage policy on coffee/full with observe_stage)."""
@@ -68,7 +81,6 @@ class LoadedPolicy:
     def __init__(self, path):
         from pathlib import Path
 
-        from mixline.train import checkpoint
         p = Path(path)
         if p.is_dir() and (p / "policy_checkpoint.pt").is_file():  # a finished run: the policy it selected
             p = path = p / "policy_checkpoint.pt"
@@ -83,7 +95,6 @@ class LoadedPolicy:
             self.task, self.env = meta.get("task", "coffee/full"), dict(meta.get("env_config", {}))
             self.iteration, self.env_steps = int(self.ckpt["algo"]["steps"]), 0
         else:
-            from mixline.train.export import load_policy
             self.policy, self.cfg, self.ckpt = load_policy(path)
             self.task, self.env = self.cfg.task, dict(self.cfg.env)
             self.iteration, self.env_steps = self.ckpt["iteration"], self.ckpt["env_steps"]

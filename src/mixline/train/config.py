@@ -15,7 +15,6 @@ import yaml
 from mixline.algos.ppo import PPOConfig
 from mixline.algos.wait import WaitConfig, WaitPhase
 from mixline.config import ConfigError, apply_overrides, preset_dir, require
-from mixline.train.warm_start import WarmStartConfig
 
 PRESET_DIR = preset_dir("train")
 SECTIONS = ("run", "ppo", "wait", "env", "warm_start")
@@ -57,6 +56,26 @@ class RunConfig:
                 f"config key 'run.eval_consecutive' must be >= 1, got {self.eval_consecutive}")
         require(self.eval_seed is None or self.eval_seed != self.seed,
                 f"config key 'run.eval_seed' must differ from the training seed {self.seed}")
+
+
+@dataclass(frozen=True)
+class WarmStartConfig:
+    episodes: int = 0  # expert episodes to clone (0 = no warm start: PPO from a random policy)
+    noise: float = 0.3  # std of the Gaussian noise on the actions the expert sends (labels are clean)
+    epochs: int = 40
+    batch: int = 512
+    lr: float = 1e-3
+    num_envs: int = 64
+    critic_iterations: int = 0  # first PPO iterations after the warm start that train the critic only
+    successes_only: bool = False  # clone only the demonstrations that ended in success
+
+    def validate(self) -> None:
+        for key in ("episodes", "critic_iterations"):
+            require(getattr(self, key) >= 0, f"config key 'warm_start.{key}' must be >= 0, got {getattr(self, key)}")
+        for key in ("epochs", "batch", "num_envs"):
+            require(getattr(self, key) >= 1, f"config key 'warm_start.{key}' must be >= 1, got {getattr(self, key)}")
+        require(self.noise >= 0, f"config key 'warm_start.noise' must be >= 0, got {self.noise}")
+        require(self.lr > 0, f"config key 'warm_start.lr' must be > 0, got {self.lr}")
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Loading trained policies and exporting them (TorchScript, ONNX) with their normalizer."""
+"""Exporting trained policies (TorchScript, ONNX) with their normalizer inside."""
 from __future__ import annotations
 
 import warnings
@@ -6,10 +6,6 @@ from pathlib import Path
 
 import torch
 from torch import nn
-
-from mixline.algos.ppo import PPOConfig
-from mixline.train import checkpoint
-from mixline.train.config import TrainConfig
 
 
 class DeterministicPolicy(nn.Module):
@@ -24,24 +20,14 @@ class DeterministicPolicy(nn.Module):
         return self.model(obs).clamp(-1.0, 1.0)
 
 
-def load_model(ckpt: dict):
-    """The ActorCritic of a training checkpoint (in eval mode)."""
-    cfg = TrainConfig.from_dict(ckpt["config"])
-    spec = ckpt["model_spec"]
-    model = PPOConfig.build_model(cfg.ppo, spec["obs_dim"], spec["action_dim"], groups=spec.get("action_groups"))
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), cfg
-
-
-def load_policy(path) -> tuple[DeterministicPolicy, TrainConfig, dict]:
-    ckpt = checkpoint.load(path, policy_ok=True)
-    model, cfg = load_model(ckpt)
-    return DeterministicPolicy(model).eval(), cfg, ckpt
+def policy_dims(policy) -> tuple[int, int]:
+    """(obs_dim, action_dim) of a PPO DeterministicPolicy (wrapping its model) or an offline actor."""
+    m = policy if hasattr(policy, "obs_dim") else policy.model
+    return m.obs_dim, m.action_dim
 
 
 def _example(policy: nn.Module) -> torch.Tensor:
     """One zero observation for tracing: PPO policies wrap their model, offline actors are one."""
-    from mixline.train.actor import policy_dims
     return torch.zeros(1, policy_dims(policy)[0])
 
 

@@ -11,33 +11,12 @@ first 2.7M env steps (docs/notebook/2026-12-18.md).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import torch
 
-from mixline.config import require
+from mixline.train.config import WarmStartConfig
 
 DEMO_SEED_OFFSET = 200_003  # the demonstrations' env seed: run.seed + this (held-out: + 100_003)
-
-
-@dataclass(frozen=True)
-class WarmStartConfig:
-    episodes: int = 0  # expert episodes to clone (0 = no warm start: PPO from a random policy)
-    noise: float = 0.3  # std of the Gaussian noise on the actions the expert sends (labels are clean)
-    epochs: int = 40
-    batch: int = 512
-    lr: float = 1e-3
-    num_envs: int = 64
-    critic_iterations: int = 0  # first PPO iterations after the warm start that train the critic only
-    successes_only: bool = False  # clone only the demonstrations that ended in success
-
-    def validate(self) -> None:
-        for key in ("episodes", "critic_iterations"):
-            require(getattr(self, key) >= 0, f"config key 'warm_start.{key}' must be >= 0, got {getattr(self, key)}")
-        for key in ("epochs", "batch", "num_envs"):
-            require(getattr(self, key) >= 1, f"config key 'warm_start.{key}' must be >= 1, got {getattr(self, key)}")
-        require(self.noise >= 0, f"config key 'warm_start.noise' must be >= 0, got {self.noise}")
-        require(self.lr > 0, f"config key 'warm_start.lr' must be > 0, got {self.lr}")
 
 
 class _Recorder:

@@ -23,10 +23,10 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from mixline.control.grasp import grasp_frame
 from mixline.sim import scene
 from mixline.sim.franka import FINGER_MAX
 from mixline.tasks.coffee import success
+from mixline.tasks.coffee.frames import grasp_frame
 from mixline.tasks.coffee.state import CoffeeState
 
 AROUND_MARGIN = 0.002  # pads may sit this far inside the object's surface (contact penetration)

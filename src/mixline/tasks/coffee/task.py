@@ -9,7 +9,6 @@ import numpy as np
 import torch
 
 from mixline.config import ConfigError
-from mixline.data.state_bank import StateBank, model_signature
 from mixline.sim import scene
 from mixline.sim.franka import FINGER_MAX
 from mixline.sim.index import SceneIndex
@@ -31,7 +30,9 @@ class CoffeeTask(Task):
     state_attrs = ("targets", "unheld", "last_actions", "time_seen", "progress.streak", "progress.stage_reached",
                    "progress.stir_angle", "progress.prev_angle", "progress.was_stirring", "bank_start")
 
-    def __init__(self, cfg: CoffeeConfig, backend):
+    def __init__(self, cfg: CoffeeConfig, backend, start_states: tuple | None = None):
+        """`start_states`: (states (K, nstate) in MuJoCo's full-physics layout, joint targets (K, 18)),
+        the state bank `cfg.state_bank` names, read and checked against the model by the caller."""
         self.cfg = cfg
         self.backend = backend
         self.obs_dim = OBS_DIM + (NUM_STAGES if cfg.observe_stage else 0)
@@ -62,10 +63,13 @@ class CoffeeTask(Task):
         self.last_actions = torch.zeros((n, ACTION_DIM), device=dev)
         self.time_seen = backend.time.clone()
         self.rest_z = torch.tensor([scene.SPOON_POS[2], scene.CUP_POS[2]], dtype=torch.float64, device=dev)
-        self.bank = StateBank.load(cfg.state_bank, m) if cfg.state_bank else None
+        if bool(cfg.state_bank) != (start_states is not None):
+            raise ConfigError("env config state_bank names a bank file: its states must be handed to the task "
+                              "(mixline.make_env reads them)")
+        self.bank = None if start_states is None else tuple(np.asarray(a, dtype=np.float64) for a in start_states)
         self.bank_start = torch.zeros(n, dtype=torch.bool, device=dev)  # each episode: began from the bank
-        if self.bank is not None and self.bank.targets.shape[1] != ACTION_DIM:
-            raise ConfigError(f"state bank '{cfg.state_bank}' holds {self.bank.targets.shape[1]} joint targets, "
+        if self.bank is not None and self.bank[1].shape[1] != ACTION_DIM:
+            raise ConfigError(f"state bank '{cfg.state_bank}' holds {self.bank[1].shape[1]} joint targets, "
                               f"this task has {ACTION_DIM}")
         self.reader = StateReader(i, backend, self.q_adr, self.qd_adr, self.q_low, self.q_high, self.rest_z)
         self.object_qpos = self.reader.qpos_idx[ACTION_DIM:]  # spoon, then cup free joint (2 x 7)
@@ -103,9 +107,10 @@ class CoffeeTask(Task):
         self.bank_start[env_ids] = from_bank
         ids = env_ids[from_bank]
         if len(ids):
-            rows = self.bank.sample(len(ids), generator)
-            self.backend.set_state(ids, self.bank.states[rows])
-            self.targets[ids] = torch.as_tensor(self.bank.targets[rows], device=self.device)
+            states, targets = self.bank
+            rows = torch.randint(len(states), (len(ids),), generator=generator, device=generator.device).cpu().numpy()
+            self.backend.set_state(ids, states[rows])
+            self.targets[ids] = torch.as_tensor(targets[rows], device=self.device)
             self.backend.ctrl[ids] = self.targets[ids]
         ids = env_ids[~from_bank]
         if len(ids):
@@ -132,13 +137,6 @@ class CoffeeTask(Task):
         self.time_seen[env_ids] = self.backend.time[env_ids]
 
     # -- control ----------------------------------------------------------------------------
-    def save_bank(self, env_ids, path, info: dict | None = None):
-        """Save the current physics states and joint targets of `env_ids` as a state bank."""
-        ids = torch.as_tensor(env_ids).reshape(-1)
-        bank = StateBank(self.backend.get_state(ids), self.targets[ids.to(self.device)].cpu().numpy(),
-                         model_signature(self.backend.model), info or {})
-        return bank.save(path)
-
     def apply_actions(self, actions: torch.Tensor) -> None:
         self.last_actions = actions
         self.targets = torch.clamp(self.targets + self.action_gain * actions.to(torch.float64),

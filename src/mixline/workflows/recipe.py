@@ -4,8 +4,8 @@ stage policies → CQL (and BC) offline → evaluate on coffee/full → report.
 
 Every step writes its result to `<out>/steps/<name>.json` when it completes; a step whose result
 exists is skipped, so an interrupted run resumes at the step it was in (a training step that was
-cut off continues from its last checkpoint with --resume). The steps call the same commands a user
-would (`mixline train/eval/collect/offline`), with the arguments of a run preset
+cut off continues from its last checkpoint). The steps call the workflow functions a user's commands
+call (`mixline train/eval/collect/offline`), with the settings of a run preset
 (mixline/configs/run/<preset>.yaml).
 
 With `stage_policies` (e.g. the shipped `checkpoints/`), the stages found there are taken as given
@@ -17,10 +17,9 @@ still be trained and measured, but the chain is then not Mixline's as a whole.
 """
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +28,10 @@ import yaml
 
 from mixline.config import ConfigError, apply_overrides, preset_dir
 from mixline.data.atomic import atomic_write_text
+from mixline.workflows.collect import STAGE_ONLY_KEYS, CollectSpec, collect_dataset
+from mixline.workflows.evaluate import EvalSpec, evaluate
+from mixline.workflows.offline import OfflineSpec, learn_offline
+from mixline.workflows.training import TrainSpec, train
 
 RUN_PRESETS = preset_dir("run")
 STAGES = ("grasp_lift", "insert", "stir")
@@ -117,27 +120,9 @@ def with_overrides(recipe: RunRecipe, items: list[str]) -> RunRecipe:
     return out
 
 
-def _cli(argv: list[str], interruptible: bool = False) -> dict:
-    """Run `mixline ARGV`, returning the JSON it printed (its last JSON document). `interruptible`:
-    exit 130 (stopped by a signal, saved and resumable) returns {"stop": "interrupted"}."""
-    from mixline.cli import main
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = main(argv)
-    if rc == 130 and interruptible:
-        return {"stop": "interrupted"}
-    if rc != 0:
-        raise RuntimeError(f"step failed (exit {rc}): mixline {' '.join(argv)}")
-    text = buf.getvalue().strip()
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return json.loads(text.splitlines()[-1])
-
-
-def _resumable(argv: list[str], what: str) -> dict:
-    """`_cli(argv)` for a step that saves and exits 130 on a signal: then one line, resumable."""
-    res = _cli(argv, interruptible=True)
+def _resumable(result, what: str) -> dict:
+    """The dict of a training or offline `result`; one resumable line when it was stopped by a signal."""
+    res = result.to_dict()
     if res.get("stop") == "interrupted":
         raise ConfigError(f"{what} was interrupted (checkpoint saved); run the same mixline run command "
                           "again to continue")
@@ -167,21 +152,23 @@ class Pipeline:
         self.log(f"[{name}] finished in {res['step_wall_s']:.0f} s")
         return res
 
-    def _train(self, task: str, run_dir: Path, extra: list[str], seed: int | None = None) -> dict:
+    def _train(self, task: str, run_dir: Path, sets: list[str], seed: int | None = None,
+               init_from: str | None = None) -> dict:
         if (run_dir / "checkpoints" / "latest.pt").exists():  # cut off earlier: continue it
-            argv = ["train", "--run-dir", str(run_dir), "--resume", "--quiet"]
+            spec = TrainSpec(run_dir=str(run_dir), resume=True, quiet=True)
         else:
-            sets = [x for kv in self.r.train_sets.get(task.split("/")[-1], []) for x in ("--set", kv)]
-            argv = ["train", "--task", task, "--preset", self.r.train_preset, "--run-dir", str(run_dir),
-                    "--quiet", "--set", f"run.seed={self.r.seed if seed is None else seed}", *sets, *extra]
-        return _resumable(argv, f"training of {task} in {run_dir}")
+            seed = self.r.seed if seed is None else seed
+            spec = TrainSpec(task=task, preset=self.r.train_preset, run_dir=str(run_dir), init_from=init_from,
+                             sets=(f"run.seed={seed}", *self.r.train_sets.get(task.split("/")[-1], []), *sets),
+                             quiet=True)
+        return _resumable(train(spec), f"training of {task} in {run_dir}")
 
-    def _train_stage(self, stage: str, run_dir: Path, extra: list[str]) -> dict:
+    def _train_stage(self, stage: str, run_dir: Path, sets: list[str]) -> dict:
         """A stage trained to its held-out target: a stalled run is continued from the best policy so
         far with a fresh seed (`stage_retries` times at most); a stage that still falls short stops
         the recipe (rerunning the command continues where it stopped)."""
         r, task = self.r, f"coffee/{stage}"
-        attempts = [{**self._train(task, run_dir, extra), "run_dir": str(run_dir)}]
+        attempts = [{**self._train(task, run_dir, sets), "run_dir": str(run_dir)}]
 
         def held(a: dict) -> float | None:
             return a.get("heldout_best")
@@ -195,7 +182,7 @@ class Pipeline:
             retry_dir = run_dir.with_name(f"{stage}-retry{k}")
             self.log(f"[{stage}] held-out success {held(best()):.3f} < {r.stage_target}: retry {k} of "
                      f"{r.stage_retries} from {src}, seed {r.seed + 10_000 * k}")
-            res = self._train(task, retry_dir, [*extra, "--init-from", str(src)], seed=r.seed + 10_000 * k)
+            res = self._train(task, retry_dir, sets, seed=r.seed + 10_000 * k, init_from=str(src))
             attempts.append({**res, "run_dir": str(retry_dir), "init_from": str(src)})
         chosen = best()
         if held(chosen) is not None and held(chosen) < r.stage_target:
@@ -209,12 +196,12 @@ class Pipeline:
 
     def _bank(self, stage: str, policy_dir: Path, bank: Path, seed: int, expert_seed: int) -> dict:
         """The next stage's start bank: success end states of `stage`'s policy on `seed`."""
-        from mixline.control.expert import build_bank
-        res = _cli(["eval", str(policy_dir), "--episodes", str(self.r.bank_episodes), "--num-envs",
-                    str(self.r.num_envs), "--seed", str(seed), "--save-bank", str(bank), "--json",
-                    "--quiet"] + (["--state-bank", str(self._banks.get(stage))] if stage in self._banks else []))
-        rows = res.get("saved_bank", {}).get("rows", 0)
-        out = {"stage": stage, "policy_success_rate": res["success_rate"], "policy_rows": rows, "source": "policy",
+        from mixline.control.banks import build_bank
+        res = evaluate(EvalSpec(str(policy_dir), episodes=self.r.bank_episodes, num_envs=self.r.num_envs, seed=seed,
+                                save_bank=str(bank), state_bank=str(self._banks[stage]) if stage in self._banks
+                                else None, quiet=True))
+        rows = res.saved_bank["rows"]
+        out = {"stage": stage, "policy_success_rate": res.success_rate, "policy_rows": rows, "source": "policy",
                "seed": seed}
         if rows < self.r.min_bank_rows:
             self.log(f"[bank after {stage}] the policy gave {rows} success states (< {self.r.min_bank_rows}): "
@@ -226,10 +213,9 @@ class Pipeline:
 
     def _eval_stage(self, stage: str, policy_dir: Path, seed: int) -> dict:
         """A stage policy alone: stage 1 from home starts, stages 2 and 3 from their held-out bank."""
-        bank = ["--state-bank", str(self._heldout[stage])] if stage in self._heldout else []
-        res = _cli(["eval", str(policy_dir), "--episodes", str(self.r.eval_episodes),
-                    "--num-envs", str(self.r.num_envs), "--seed", str(seed), "--json", "--quiet", *bank])
-        return {**res, "seed": seed}
+        res = evaluate(EvalSpec(str(policy_dir), episodes=self.r.eval_episodes, num_envs=self.r.num_envs, seed=seed,
+                                state_bank=str(self._heldout[stage]) if stage in self._heldout else None, quiet=True))
+        return res.to_dict()
 
     def given_policies(self) -> dict[str, Path]:
         """Stage -> policy checkpoint of the stages taken from `stage_policies`."""
@@ -266,12 +252,10 @@ class Pipeline:
             if stage in given:
                 self.step(f"{k + 1}_train_{stage}", lambda s=stage: self._given(s, given[s]))
             else:
-                extra = []
-                if stage in self._banks:
-                    extra = ["--set", f"env.state_bank={self._banks[stage]}",
-                             "--set", f"run.eval_bank={self._heldout[stage]}"]
+                banks = ([f"env.state_bank={self._banks[stage]}", f"run.eval_bank={self._heldout[stage]}"]
+                         if stage in self._banks else [])
                 res = self.step(f"{k + 1}_train_{stage}",
-                                lambda s=stage, e=extra: self._train_stage(s, train_dirs[s], e))
+                                lambda s=stage, b=banks: self._train_stage(s, train_dirs[s], b))
                 train_dirs[stage] = Path(res.get("run_dir", train_dirs[stage]))  # the attempt that was selected
             if stage not in given:  # the stage's own figure: 256 fresh episodes on a seed no step used
                 self.step(f"{k + 1}_eval_{stage}",
@@ -286,20 +270,21 @@ class Pipeline:
                     s, train_dirs[s], b, seeds["heldout_bank"], seeds["expert_bank"] + 1))
                 self._banks[nxt], self._heldout[nxt] = Path(res["path"]), Path(hres["path"])
         dataset = out / "dataset"
-        pols = [x for s in STAGES for x in ("--policy", f"{s}={train_dirs[s]}")]
-        self.step("4_collect", lambda: _cli(
-            ["collect", "--source", r.collect_source, *pols, "--expert-fraction", str(r.expert_fraction),
-             "--episodes", str(r.collect_episodes), "--num-envs", str(r.num_envs), "--seed", str(seeds["collect"]),
-             "--out", str(dataset), "--overwrite", "--json", "--quiet", *self._full_len(),
-             *(["--set", "env.observe_stage=true"] if r.observe_stage else [])]))
+        env_sets = {**({"episode_length": r.eval_episode_length} if r.eval_episode_length else {})}
+        self.step("4_collect", lambda: collect_dataset(CollectSpec(
+            source=r.collect_source, policies={s: str(train_dirs[s]) for s in STAGES},
+            expert_fraction=r.expert_fraction, episodes=r.collect_episodes, num_envs=r.num_envs,
+            seed=seeds["collect"], out=str(dataset), overwrite=True, quiet=True,
+            env={**env_sets, **({"observe_stage": True} if r.observe_stage else {})},
+            command="mixline " + " ".join(sys.argv[1:]))).to_dict())
         for algo in r.offline_algos:
             run_dir = out / "offline" / algo
-            sets = [x for kv in r.offline_sets for x in ("--set", kv)]
-            argv = (["offline", "--run-dir", str(run_dir), "--resume", "--quiet"]
+            spec = (OfflineSpec(run_dir=str(run_dir), resume=True, quiet=True)
                     if (run_dir / "checkpoints" / "latest.pt").exists() else
-                    ["offline", "--dataset", str(dataset), "--algo", algo, "--preset", r.offline_preset,
-                     "--run-dir", str(run_dir), "--quiet", "--set", f"run.seed={seeds['offline']}", *sets])
-            self.step(f"5_offline_{algo}", lambda a=argv, d=run_dir: _resumable(a, f"offline learning in {d}"))
+                    OfflineSpec(dataset=str(dataset), algo=algo, preset=r.offline_preset, run_dir=str(run_dir),
+                                sets=(f"run.seed={seeds['offline']}", *r.offline_sets), quiet=True))
+            self.step(f"5_offline_{algo}", lambda sp=spec, d=run_dir: _resumable(
+                learn_offline(sp), f"offline learning in {d}"))
         if r.baseline:
             budget = sum(a["env_steps"] for k, s in enumerate(STAGES)  # every attempt of every stage
                          for a in self.results[f"{k + 1}_train_{s}"].get("attempts",
@@ -308,15 +293,15 @@ class Pipeline:
             full = make_config("coffee/full", r.train_preset)
             iters = max(1, math.ceil(budget / (full.run.num_envs * full.ppo.horizon)))
             self.step("6_train_ppo_full", lambda: {**self._train(
-                "coffee/full", out / "train" / "full_ppo", ["--set", f"run.max_iterations={iters}"]),
+                "coffee/full", out / "train" / "full_ppo", [f"run.max_iterations={iters}"]),
                 "env_step_budget": budget})
         evals = {algo: out / "offline" / algo for algo in r.offline_algos}
         if r.baseline:
             evals["ppo_full"] = out / "train" / "full_ppo"
         for name, path in evals.items():
-            self.step(f"7_eval_{name}", lambda p=path: _cli(
-                ["eval", str(p), "--task", "coffee/full", "--episodes", str(r.eval_episodes), "--num-envs",
-                 str(r.num_envs), "--seed", str(seeds["eval"]), "--json", "--quiet", *self._full_len()]))
+            self.step(f"7_eval_{name}", lambda p=path: evaluate(EvalSpec(
+                str(p), task="coffee/full", episodes=r.eval_episodes, num_envs=r.num_envs, seed=seeds["eval"],
+                env=env_sets, quiet=True)).to_dict())
         self.step("7_eval_chain", lambda: self._eval_chain(train_dirs))
         if r.video:
             self.step("8_video", self._video)
@@ -329,7 +314,6 @@ class Pipeline:
         """(c) the stage policies chained with oracle switching on coffee/full."""
         import torch
 
-        from mixline.commands.collect import STAGE_ONLY_KEYS
         from mixline.data.collect import StageChain
         from mixline.envs.registry import make_env
         from mixline.evaluation import run_episodes, summarize
@@ -348,18 +332,15 @@ class Pipeline:
             env.close()
         return {**res, "seed": seed, "policies": {s: str(p) for s, p in train_dirs.items()}}
 
-    def _full_len(self) -> list[str]:
-        n = self.r.eval_episode_length
-        return ["--set", f"env.episode_length={n}"] if n else []
-
     def _video(self) -> dict:
         """The first offline-RL policy of the recipe (not BC) on one whole-task episode."""
         algo = next((a for a in self.r.offline_algos if a != "bc"), self.r.offline_algos[0])
         path = self.out / f"whole_task_{algo}.mp4"
+        n = self.r.eval_episode_length
         try:
-            _cli(["eval", str(self.out / "offline" / algo), "--task", "coffee/full", "--episodes", "1",
-                  "--num-envs", "1", "--seed", str(self.r.seeds()["eval"]), "--video", str(path), "--json", "--quiet",
-                  *self._full_len()])
+            evaluate(EvalSpec(str(self.out / "offline" / algo), task="coffee/full", episodes=1, num_envs=1,
+                              seed=self.r.seeds()["eval"], video=str(path), quiet=True,
+                              env={"episode_length": n} if n else {}))
         except Exception as e:  # no offscreen GL on this machine: the report says so
             return {"video": None, "error": f"{type(e).__name__}: {e}"}
         return {"video": str(path)}

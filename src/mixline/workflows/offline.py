@@ -1,0 +1,111 @@
+"""Learn a policy offline from a dataset written by `collect_dataset`:
+`learn_offline(OfflineSpec(...)) -> OfflineResult`.
+
+Algorithms: CQL(H) on SAC (`cql`), CQL with a BC term (`cql_bc`), implicit Q-learning (`iql`) and
+behaviour cloning (`bc`), with the offline presets (mixline/configs/offline/) plus overrides.
+Observations are normalized by the dataset's statistics inside the policy; the deterministic
+policy is exported (TorchScript, ONNX). A resumed run continues its checkpoint exactly.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mixline.config import ConfigError
+from mixline.workflows._log import progress_bar, stderr_log, train_to_end
+
+ALGOS = ("cql", "cql_bc", "iql", "bc")
+RESUME_KEYS = {"run.updates", "run.max_minutes"}  # what --resume may change: the budget
+
+
+@dataclass(frozen=True)
+class OfflineSpec:
+    dataset: str | None = None  # dataset folder (from collect); not needed to resume
+    algo: str = "cql"
+    preset: str = "cpu"  # mixline/configs/offline/<preset>.yaml or a YAML path
+    sets: tuple = ()  # "section.key=value" overrides (sections run, cql)
+    run_dir: str | None = None  # default runs/offline/<algo>-<preset>-s<seed>
+    resume: bool = False
+    quiet: bool = False
+
+
+@dataclass(frozen=True)
+class OfflineResult:
+    run_dir: str
+    algo: str
+    stop: str  # why learning ended ("interrupted": saved, resumable)
+    updates: int
+    wall_clock_s: float  # over all sessions of the run
+    dataset: str
+    last: dict = field(default_factory=dict)  # the last logged metrics
+    policy: str = ""
+    onnx: str | None = None
+    world_size: int = 1
+    ranks_in_sync: bool = True
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _config(spec: OfflineSpec):
+    from mixline.train.config import merge_sections, parse_sets
+    from mixline.train.offline import OfflineConfig, load_offline, make_offline_config
+    if spec.resume:
+        if not spec.run_dir:
+            raise ConfigError("--resume needs --run-dir")
+        ckpt = load_offline(spec.run_dir)
+        cfg = OfflineConfig.from_dict(ckpt["config"])
+        if spec.sets:  # only the budget may change on resume
+            over = parse_sets(list(spec.sets), ("run", "cql"))
+            changed = {f"{s}.{k}" for s, kv in over.items() for k in kv}
+            if changed - RESUME_KEYS:
+                raise ConfigError(f"--resume can only change {sorted(RESUME_KEYS)}, "
+                                  f"not {sorted(changed - RESUME_KEYS)}")
+            cfg = type(cfg).from_dict(merge_sections(cfg.to_dict(), over))
+        return cfg, Path(spec.run_dir), ckpt
+    if not spec.dataset:
+        raise ConfigError("--dataset is required (a folder written by mixline collect)")
+    if spec.algo not in ALGOS:
+        raise ConfigError(f"unknown offline algorithm {spec.algo!r} (known: {list(ALGOS)})")
+    cfg = make_offline_config(spec.dataset, spec.preset, [f"cql.algo={spec.algo}", *spec.sets])
+    run_dir = Path(spec.run_dir or f"runs/offline/{cfg.cql.algo}-{Path(spec.preset).stem}-s{cfg.run.seed}")
+    if (run_dir / "checkpoints" / "latest.pt").exists():
+        raise ConfigError(f"{run_dir} already holds a checkpoint; use --resume or another --run-dir")
+    return cfg, run_dir, None
+
+
+def learn_offline(spec: OfflineSpec) -> OfflineResult | None:
+    """Learn as `spec` says. Under torchrun every rank calls this; ranks other than 0 return None."""
+    from mixline import distributed
+    from mixline.train.export import export_onnx, export_torchscript
+    from mixline.train.offline import OfflineRunner
+
+    distributed.init_from_env()  # torchrun: data-parallel over dataset shards (CPU: gloo)
+    quiet = spec.quiet or not distributed.is_main()
+    log = stderr_log(quiet)
+    cfg, run_dir, ckpt = _config(spec)
+    runner = OfflineRunner(cfg, run_dir, log=log)
+    if ckpt is not None:
+        runner.load_state_dict(ckpt)
+    log(f"{cfg.cql.algo} on {cfg.dataset}: {runner.size} transitions, obs {runner.obs_dim}, actions "
+        f"{runner.action_dim}; {cfg.run.updates} updates -> {run_dir}")
+    bar = progress_bar(quiet, cfg.run.updates, runner.steps, unit="upd")
+
+    def progress(rec):
+        if bar is not None:
+            bar.update(rec["update"] - bar.n)
+            shown = {k.split("/")[-1]: f"{rec[k]:.3g}" for k in ("loss/actor", "cql/gap", "cql/alpha_prime")
+                     if k in rec}
+            bar.set_postfix(shown, refresh=False)
+
+    reason, in_sync = train_to_end(runner, bar, progress)
+    if not distributed.is_main():
+        return None
+    ts = export_torchscript(runner.algo.actor, run_dir / "policy.pt")
+    onnx = export_onnx(runner.algo.actor, run_dir / "policy.onnx")
+    return OfflineResult(run_dir=str(run_dir), algo=cfg.cql.algo, stop=reason, updates=runner.steps,
+                         wall_clock_s=round(runner.elapsed_s, 1), dataset=cfg.dataset,
+                         last=runner.history[-1] if runner.history else {}, policy=str(ts),
+                         onnx=str(onnx) if onnx else None, world_size=distributed.world_size(),
+                         ranks_in_sync=in_sync)
