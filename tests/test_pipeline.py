@@ -202,3 +202,14 @@ def test_a_step_stopped_by_a_signal_ends_the_run_with_one_resumable_line(monkeyp
     with pytest.raises(ConfigError, match="offline learning in runs/x was interrupted.*same mixline run command"):
         _resumable(result("interrupted"), "offline learning in runs/x")
     assert _resumable(result("done"), "offline learning in runs/x")["updates"] == 3
+
+
+def test_a_resumed_steps_wall_clock_counts_every_session():
+    """A step cut off and resumed timed only its last session; its runs' own clocks count them all."""
+    from mixline.report.run_report import step_seconds
+    assert step_seconds({"step_wall_s": 900.0, "stop": "done", "wall_clock_s": 1700.0}) == 1700.0  # resumed
+    assert step_seconds({"step_wall_s": 420.0, "stop": "done", "wall_clock_s": 406.0}) == 420.0  # one session
+    retried = {"step_wall_s": 100.0, "stop": "max_minutes", "wall_clock_s": 300.0,
+               "attempts": [{"wall_clock_s": 500.0}, {"wall_clock_s": 300.0}]}
+    assert step_seconds(retried) == 800.0
+    assert step_seconds({"step_wall_s": 15.6, "wall_clock_s": 15.5}) == 15.6  # an evaluation: its own time

@@ -108,6 +108,15 @@ def _start(train: dict) -> str:
     return "given" if train.get("given") else "random policy"
 
 
+def step_seconds(step: dict) -> float:
+    """Wall-clock of one recipe step. A training step resumed after an interruption timed only its
+    last session (step_wall_s), while its runs' own clocks (wall_clock_s, kept in their checkpoints)
+    cover every session: the larger of the two counts, over all attempts of a retried stage."""
+    runs = step.get("attempts") or [step]
+    trained = sum(float(a.get("wall_clock_s") or 0.0) for a in runs) if "stop" in step else 0.0
+    return max(float(step.get("step_wall_s", 0.0)), trained)
+
+
 def write_report_json(pipe) -> Path:
     """report.json beside report.md: the run's figures, seeds, overrides and provenance."""
     import dataclasses
@@ -134,7 +143,7 @@ def write_report_json(pipe) -> Path:
                           "success": c.get("success_rate")},
            "offline": offline, "chain": _success(res.get("7_eval_chain")),
            "baseline_ppo_full": _success(res.get("7_eval_ppo_full")),
-           "wall_s_total": round(sum(float(v.get("step_wall_s", 0.0)) for v in res.values()), 1),
+           "wall_s_total": round(sum(step_seconds(v) for v in res.values()), 1),
            "provenance": current()}
     path = pipe.out / "report.json"
     atomic_write_text(path, json.dumps(out, indent=1, default=str) + "\n")
