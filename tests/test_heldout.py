@@ -89,3 +89,18 @@ def test_heldout_env_drops_training_aids_and_stages_2_3_need_a_heldout_bank():
         heldout.heldout_env_config("coffee/stir", {"state_bank": "train.npz"}, "")
     with pytest.raises(ConfigError, match="eval_seed"):
         make_config("coffee/grasp_lift", "smoke", ["run.seed=3", "run.eval_seed=3"])
+
+
+def test_a_stage_policy_finds_its_held_out_bank_without_flags(tmp_path):
+    """`mixline eval CKPT` on insert/stir: start_states_eval.npz beside the checkpoint, else the
+    run's held-out bank when it is on this machine, else None (the training bank is the fallback)."""
+    import types
+
+    from mixline.workflows.evaluate import heldout_bank
+    run = types.SimpleNamespace(eval_bank=str(tmp_path / "gone.npz"))
+    loaded = types.SimpleNamespace(path=str(tmp_path / "policy_checkpoint.pt"), cfg=types.SimpleNamespace(run=run))
+    assert heldout_bank(loaded) is None  # neither file exists
+    (tmp_path / "gone.npz").write_bytes(b"x")
+    assert heldout_bank(loaded) == str(tmp_path / "gone.npz")
+    (tmp_path / "start_states_eval.npz").write_bytes(b"x")
+    assert heldout_bank(loaded) == str(tmp_path / "start_states_eval.npz")

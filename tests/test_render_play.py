@@ -63,12 +63,27 @@ def test_play_writes_gif_with_expected_frames(tmp_path, renderer, capsys):
     assert frames.shape[1:3] == (H, W)
 
 
-def test_play_without_random_is_a_one_line_error(tmp_path, capsys):
-    rc = main(["play", "--steps", "5", "--out", str(tmp_path / "x.gif")])
-    assert rc == 2
-    err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "--random" in err and "not available yet" in err
+def test_play_needs_a_policy_or_random_a_one_line_error(tmp_path, capsys):
+    for args in ([], ["runs/x", "--random"]):
+        rc = main(["play", *args, "--steps", "5", "--out", str(tmp_path / "x.gif")])
+        assert rc == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "CHECKPOINT" in err and "--random" in err
     assert not (tmp_path / "x.gif").exists()
+
+
+def test_play_renders_a_trained_policy(tmp_path, renderer, capsys):
+    run = tmp_path / "run"
+    assert main(["train", "--task", "coffee/grasp_lift", "--preset", "smoke", "--run-dir", str(run), "--quiet",
+                 *[x for kv in ("run.num_envs=2", "ppo.horizon=4", "run.max_iterations=1", "wait=off")
+                   for x in ("--set", kv)]]) == 0
+    capsys.readouterr()
+    out = tmp_path / "policy.gif"
+    assert main(["play", str(run), "--steps", "8", "--out", str(out), "--width", str(W), "--height", str(H)]) == 0
+    assert capsys.readouterr().out.strip() == str(out)
+    frames = iio.imread(out, index=None)
+    assert frames.shape[0] == 4 and frames.shape[1:3] == (H, W)
+    assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 0  # the arms moved
 
 
 def test_egl_is_the_default_when_mujoco_gl_is_unset(renderer):

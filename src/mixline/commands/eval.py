@@ -24,7 +24,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--seed", type=int, default=1000, help="env seed (use one not seen in training)")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="env.KEY=VALUE",
                    help="override an env config key for evaluation")
-    p.add_argument("--state-bank", default=None, help="insert/stir: reset from this bank (default: the training one)")
+    p.add_argument("--state-bank", default=None,
+                   help="insert/stir: reset from this bank (default: start_states_eval.npz beside the checkpoint, "
+                        "else the run's held-out bank, else its training bank)")
     p.add_argument("--wait-rule", choices=("auto", "on", "off"), default="auto",
                    help="in-episode wait rule: as trained (auto), forced on or off")
     p.add_argument("--save-bank", default=None, help="save the success end states here (.npz) for the next stage")

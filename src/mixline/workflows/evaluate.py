@@ -88,13 +88,31 @@ def eval_env_config(loaded, task: str, overrides: dict, state_bank: str | None) 
         env_kw.update(terminate_on_success=True, truncate_on_success=False)
     env_kw.pop("num_threads", None)  # a property of this machine, passed apart
     env_kw.pop("state_bank_fraction", None)  # a training aid: evaluation uses the task's own starts
-    if state_bank:
-        env_kw["state_bank"] = state_bank
     if task.split("/")[-1] not in ("insert", "stir"):
         env_kw.pop("state_bank", None)
-    elif not env_kw.get("state_bank"):
-        raise ConfigError(f"{task} starts from a state bank: pass --state-bank FILE")
+        return env_kw
+    bank = state_bank or heldout_bank(loaded)
+    if bank:
+        env_kw["state_bank"] = bank
+    elif not env_kw.get("state_bank") or not Path(env_kw["state_bank"]).is_file():
+        raise ConfigError(f"{task} starts from a state bank: pass --state-bank FILE (no {HELDOUT_BANK} beside "
+                          f"{loaded.path} and no held-out or training bank of its run on this machine)")
     return env_kw
+
+
+HELDOUT_BANK = "start_states_eval.npz"  # held-out start states shipped beside a stage-2/3 policy
+
+
+def heldout_bank(loaded) -> str | None:
+    """The held-out start states of a stage-2/3 policy: `start_states_eval.npz` beside its checkpoint,
+    else its run's `run.eval_bank` when that file is here; None when neither is (the training bank
+    is then the fallback)."""
+    beside = Path(loaded.path).parent / HELDOUT_BANK
+    if beside.is_file():
+        return str(beside)
+    run = getattr(loaded.cfg, "run", None)
+    eval_bank = getattr(run, "eval_bank", "")
+    return eval_bank if eval_bank and Path(eval_bank).is_file() else None
 
 
 def evaluate(spec: EvalSpec) -> EvalResult:
