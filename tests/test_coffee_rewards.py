@@ -379,7 +379,29 @@ def test_term_values_stay_in_their_declared_ranges(st, cfg):
         ctx = {"stir_delta": torch.randn(1, generator=gen, dtype=torch.float64)}
         for name, t in R.TERMS.items():
             v = f(t.fn(s, cfg, ctx))
-            assert t.lo - 1e-9 <= v <= t.hi + 1e-9, name
+            assert t.range[0] - 1e-9 <= v <= t.range[1] + 1e-9, name
+
+
+def test_each_term_is_declared_once_with_the_config_keys_it_reads():
+    """A term's table line names the config keys its function reads (checked against its source),
+    each term's weight is the config key w_<name> with the line's weight as default, and the stage
+    lists are the tables themselves."""
+    import dataclasses
+    import inspect
+    import re
+
+    from mixline.tasks.coffee import CoffeeConfig
+    from mixline.tasks.coffee.terminations import FAILURES
+    fields = {f.name: f.default for f in dataclasses.fields(CoffeeConfig)}
+    for t in R.TERMS.values():
+        assert set(re.findall(r"cfg\.(\w+)", inspect.getsource(t.fn))) == set(t.params), t.name
+        assert set(t.params) <= set(fields) and fields[f"w_{t.name}"] == t.weight, t.name
+    assert {k[2:] for k in fields if k.startswith("w_")} == set(R.TERMS)  # no weight without a term
+    names = [t.name for table in R.STAGE_TERMS for t in table]
+    assert names.count("held") == 2 and names.count("insert_depth") == 2  # one object in two stages
+    for t in FAILURES:
+        read = set(re.findall(r"cfg\.(\w+)|c\.(\w+)", inspect.getsource(t.fn)))
+        assert {a or b for a, b in read} <= set(t.params) | {"stage"} and set(t.params) <= set(fields), t.name
 
 
 def test_arm_split_credits_each_arm_with_its_own_terms(st, cfg):
@@ -403,10 +425,10 @@ def test_env_reward_is_the_sum_of_the_reported_terms(name):
     for _ in range(3):
         _, reward, *_, info = env.step(torch.rand(2, 18, generator=env.generator) * 2 - 1)
     terms = info["reward_terms"]
-    on = lambda names: {n for n in names if R.weight(env.task.cfg, n) != 0}  # zero weights are skipped
+    on = lambda terms: {t.name for t in terms if R.weight(env.task.cfg, t.name) != 0}  # zero weights: skipped
     expect = on(R.STAGE_TERMS[stage] + R.COMMON_TERMS)
     if name == "coffee/full":
-        expect = on({n for names in R.STAGE_TERMS for n in names} | set(R.COMMON_TERMS)) | {"stage_offset"}
+        expect = on({t for table in R.STAGE_TERMS for t in table} | set(R.COMMON_TERMS)) | {"stage_offset"}
     assert set(terms) == expect
     assert torch.allclose(reward, torch.stack(list(terms.values())).sum(0).float())
     assert torch.allclose(info["group_reward"].sum(1), reward, atol=1e-5)  # the arms' shares add up

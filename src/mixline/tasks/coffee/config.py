@@ -2,16 +2,21 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, make_dataclass
 from typing import Literal
 
 from mixline.config import require
+from mixline.tasks.coffee.rewards import TERMS
+
+# One config key w_<term> per reward term, its default the weight in the term's table line.
+RewardWeights = make_dataclass("RewardWeights", [(f"w_{name}", float, field(default=t.weight))
+                                                 for name, t in TERMS.items()], frozen=True)
 
 Stage = Literal["grasp_lift", "insert", "stir", "full"]
 
 
 @dataclass(frozen=True)
-class CoffeeConfig:
+class CoffeeConfig(RewardWeights):
     stage: Stage = "grasp_lift"
     episode_length: int = 500  # control steps (60 Hz): ~8.3 s
     control_dt: float = 1.0 / 60.0
@@ -69,9 +74,9 @@ class CoffeeConfig:
     # fingertip centre point below the table top.
     elbow_singularity_margin: float = 0.05
     drop_grace_steps: int = 10  # insert/stir: an object out of hand (hold_radius) this long has been dropped
-    # Rewards (rewards.py; table in docs/tasks.md): reward = sum of w_<term> * term. Terms are
-    # unweighted and penalties non-negative, so rewards carry positive and penalties negative
-    # weights; any finite number is accepted (0 switches a term off, a flipped sign inverts it).
+    # Rewards: reward = sum of w_<term> * term over the stage's terms. The weights w_<term> are
+    # config keys declared by the term tables of rewards.py (RewardWeights); any finite number is
+    # accepted (0 switches a term off, a flipped sign inverts it). Term parameters:
     collision_force: float = 50.0  # N: an arm contact above this counts as a collision
     insert_target_depth: float = 0.04  # m below the rim where insert_depth saturates
     stage_bonus: float = 1.0  # full task: margin by which a later stage out-pays an earlier one, per step
@@ -79,31 +84,8 @@ class CoffeeConfig:
     reach_lever: float = 0.0  # m per rad: angle errors added to the reach distance (0 = distance only)
     grasp_pose_scale: float = 0.02  # m: length scale of the grasp_pose term (distance + lever x angles)
     grasp_pose_lever: float = 0.05  # m per rad: how much an angle error counts against the distance
-    w_distance: float = 2.0  # stage 1 (reference weights, lift re-scaled; reach added)
-    w_reach: float = 2.0
-    w_grasp_pose: float = 0.0  # off by default (reference reward); the cpu PPO preset turns it on
-    w_rotation: float = 0.5
-    w_around: float = 0.25
-    w_finger: float = 5.0
-    w_lift: float = 4.0
-    w_held: float = 1.0  # stages 2 and 3
     insert_approach_scale: float = 0.3  # m: tanh length scale of insert_approach
     insert_entry_height: float = 0.03  # m above the rim, on the cup axis: where insert_approach aims the tip
-    w_insert_approach: float = 4.0
-    w_insert_xy: float = 3.0
-    w_insert_align: float = 1.0
-    w_insert_depth: float = 4.0
-    w_cup_upright: float = 1.0
-    w_stir_inside: float = 2.0  # stage 3
-    # 20 left PPO holding the spoon still in the cup (docs/notebook/2026-12-17-and-before.md)
-    w_stir_progress: float = 60.0
-    w_stir_force: float = -1.0
-    w_stir_streak: float = 4.0
-    w_cup_still: float = -5.0
-    w_action: float = -0.01  # every stage
-    w_collision: float = -1.0
-    w_fall: float = -10.0
-    w_cup_tilt: float = -2.0
 
     def validate(self) -> None:
         require(not (self.terminate_on_success and self.truncate_on_success),

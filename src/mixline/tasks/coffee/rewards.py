@@ -2,8 +2,10 @@
 
 Every term is a small pure function `term(st, cfg, ctx)` of a `CoffeeState`, returning an
 *unweighted* value, (N, 2) for terms of each arm (spoon arm, cup arm) and (N,) for terms of the
-scene; its weight is the config key `w_<name>`. Penalties return non-negative magnitudes and carry
-negative weights. `ctx` holds what is
+scene. Each term is declared once, one line in the per-stage tables at the end (`STAGE_TERMS`,
+`COMMON_TERMS`): its function, default weight (the env config key `w_<name>` overrides it), value
+range and the config keys it reads. Penalties return non-negative magnitudes and carry negative
+weights. `ctx` holds what is
 not physics state: "fall" (N,) bool (the task's failure flags) and "stir_delta" (N,) (the change of
 |swept angle| this step, rad; 0 when not stirring) from `Progress.stir`. Table of terms:
 docs/tasks.md.
@@ -326,46 +328,74 @@ def cup_tilt(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     return (tilt - math.radians(cfg.upright_deg)).clamp_min(0)
 
 
-class Term(NamedTuple):
+class RewTerm(NamedTuple):
+    """One reward or penalty term: its function, default weight (env config key `w_<name>`
+    overrides it), the range of its unweighted value summed over the arms (bounds the stage
+    offsets; checked by the tests), and the config keys it reads."""
+    name: str
     fn: Callable
-    lo: float  # range of the unweighted value (summed over the arms): bounds the stage offsets
-    hi: float
+    weight: float
+    range: tuple[float, float]
+    params: tuple[str, ...] = ()
 
 
-TERMS: dict[str, Term] = {
-    "distance": Term(distance, 0, 6), "reach": Term(reach, 0, 2), "rotation": Term(rotation, -2, 2),
-    "around": Term(around_term, 0, 3),
-    "grasp_pose": Term(grasp_pose, 0, 2),
-    "finger": Term(finger, 0, 2), "lift": Term(lift, 0, 2),
-    "held": Term(held, 0, 2), "insert_approach": Term(insert_approach, 0, 1), "insert_xy": Term(insert_xy, 0, 1),
-    "insert_align": Term(insert_align, 0, 1),
-    "insert_depth": Term(insert_depth, 0, 1), "cup_upright": Term(cup_upright, 0, 1),
-    "stir_inside": Term(stir_inside, 0, 1), "stir_progress": Term(stir_progress, -STIR_SPEED_CLIP, STIR_SPEED_CLIP),
-    "stir_streak": Term(stir_streak, 0, 1), "stir_force": Term(stir_force, 0, FORCE_EXCESS_CLIP),
-    "cup_still": Term(cup_still, 0, CUP_SPEED_CLIP),
-    "action": Term(action, 0, 18), "collision": Term(collision, 0, 5), "fall": Term(fall, 0, 1),
-    "cup_tilt": Term(cup_tilt, 0, math.pi),
-}
-STAGE_TERMS = (
-    ("distance", "reach", "rotation", "around", "grasp_pose", "finger", "lift"),
-    ("held", "insert_approach", "insert_xy", "insert_align", "insert_depth", "cup_upright"),
-    # insert_depth again: stir_inside alone is a step with no slope back, and PPO pulled the spoon
-    # out of the cup within the first 100 iterations (docs/notebook/2026-12-17-and-before.md)
-    ("held", "insert_depth", "stir_inside", "stir_progress", "stir_streak", "stir_force", "cup_still", "cup_upright"),
+# Terms shared by two stages are one object, listed in both.
+HELD = RewTerm("held", held, 1.0, (0, 2))
+INSERT_DEPTH = RewTerm("insert_depth", insert_depth, 4.0, (0, 1),
+                       ("insert_entry_height", "insert_target_depth", "upright_deg"))
+CUP_UPRIGHT = RewTerm("cup_upright", cup_upright, 1.0, (0, 1))
+
+STAGE_TERMS: tuple[tuple[RewTerm, ...], ...] = (
+    (  # stage 1, grasp_lift (the reference's weights, lift re-scaled; reach added)
+        RewTerm("distance", distance, 2.0, (0, 6)),
+        RewTerm("reach", reach, 2.0, (0, 2), ("reach_scale", "reach_lever")),
+        RewTerm("rotation", rotation, 0.5, (-2, 2)),
+        RewTerm("around", around_term, 0.25, (0, 3)),
+        # off by default (the reference reward); the cpu PPO preset turns it on
+        RewTerm("grasp_pose", grasp_pose, 0.0, (0, 2), ("grasp_pose_scale", "grasp_pose_lever")),
+        RewTerm("finger", finger, 5.0, (0, 2)),
+        RewTerm("lift", lift, 4.0, (0, 2), ("lift_height",)),
+    ),
+    (  # stage 2, insert
+        HELD,
+        RewTerm("insert_approach", insert_approach, 4.0, (0, 1), ("insert_entry_height", "insert_approach_scale")),
+        RewTerm("insert_xy", insert_xy, 3.0, (0, 1)),
+        RewTerm("insert_align", insert_align, 1.0, (0, 1)),
+        INSERT_DEPTH,
+        CUP_UPRIGHT,
+    ),
+    (  # stage 3, stir. insert_depth again: stir_inside alone is a step with no slope back, and PPO
+        # pulled the spoon out of the cup within the first 100 iterations (notebook 2026-12-17)
+        HELD,
+        INSERT_DEPTH,
+        RewTerm("stir_inside", stir_inside, 2.0, (0, 1), ("insert_depth", "upright_deg")),
+        # 20 left PPO holding the spoon still in the cup (docs/notebook/2026-12-17-and-before.md)
+        RewTerm("stir_progress", stir_progress, 60.0, (-STIR_SPEED_CLIP, STIR_SPEED_CLIP), ("control_dt",)),
+        RewTerm("stir_streak", stir_streak, 4.0, (0, 1), ("stir_turns",)),
+        RewTerm("stir_force", stir_force, -1.0, (0, FORCE_EXCESS_CLIP), ("stir_max_force",)),
+        RewTerm("cup_still", cup_still, -5.0, (0, CUP_SPEED_CLIP)),
+        CUP_UPRIGHT,
+    ),
 )
-COMMON_TERMS = ("action", "collision", "fall", "cup_tilt")
+COMMON_TERMS: tuple[RewTerm, ...] = (  # every stage
+    RewTerm("action", action, -0.01, (0, 18)),
+    RewTerm("collision", collision, -1.0, (0, 5), ("collision_force",)),
+    RewTerm("fall", fall, -10.0, (0, 1), ("fall_margin",)),
+    RewTerm("cup_tilt", cup_tilt, -2.0, (0, math.pi), ("upright_deg",)),
+)
+TERMS: dict[str, RewTerm] = {t.name: t for table in (*STAGE_TERMS, COMMON_TERMS) for t in table}
 
 
 def weight(cfg, name: str) -> float:
     return getattr(cfg, f"w_{name}")
 
 
-def _bounds(cfg, names) -> tuple[float, float]:
-    """Least and greatest weighted sum of the terms `names` over their ranges."""
+def _bounds(cfg, terms: tuple[RewTerm, ...]) -> tuple[float, float]:
+    """Least and greatest weighted sum of `terms` over their ranges."""
     lo = hi = 0.0
-    for n in names:
-        t, w = TERMS[n], weight(cfg, n)
-        lo, hi = lo + min(w * t.lo, w * t.hi), hi + max(w * t.lo, w * t.hi)
+    for t in terms:
+        w, (t_lo, t_hi) = weight(cfg, t.name), t.range
+        lo, hi = lo + min(w * t_lo, w * t_hi), hi + max(w * t_lo, w * t_hi)
     return lo, hi
 
 
@@ -374,7 +404,7 @@ def stage_offsets(cfg) -> tuple[float, ...]:
     """Per-step offset of stages 0..3 (3 = all done) in the full task: each stage starts where the
     previous one's best ends, plus stage_bonus, so the worst state of stage k+1 out-pays the best of
     stage k (penalties common to all stages excluded: they are equal on both sides)."""
-    bounds = [_bounds(cfg, names) for names in STAGE_TERMS] + [(0.0, 0.0)]
+    bounds = [_bounds(cfg, terms) for terms in STAGE_TERMS] + [(0.0, 0.0)]
     off = [0.0]
     for k in range(3):
         off.append(off[k] + bounds[k][1] - bounds[k + 1][0] + cfg.stage_bonus)
@@ -419,13 +449,13 @@ def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = 
     multi = len(stages) > 1  # a stage task works on one stage only: no mask
     groups = [(STAGE_TERMS[k], stage == k if multi else None) for k in stages] + [(COMMON_TERMS, None)]
     arm_names, arm_blocks, scene_names, scene_blocks = [], [], [], []
-    for names, mask in groups:
+    for table, mask in groups:
         arm, scene_ = [], []
-        for name in names:
-            if weight(cfg, name) == 0:  # switched off: not computed, not reported
+        for t in table:
+            if weight(cfg, t.name) == 0:  # switched off: not computed, not reported
                 continue
-            v = TERMS[name].fn(st, cfg, ctx)
-            (arm if v.dim() == 2 else scene_).append((name, v))
+            v = t.fn(st, cfg, ctx)
+            (arm if v.dim() == 2 else scene_).append((t.name, v))
         for part, out_names, blocks in ((arm, arm_names, arm_blocks), (scene_, scene_names, scene_blocks)):
             if part:
                 blocks.append(_weighted_block(cfg, part, mask, stage.device))

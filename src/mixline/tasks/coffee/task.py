@@ -13,7 +13,7 @@ from mixline.sim import scene
 from mixline.sim.franka import FINGER_MAX
 from mixline.sim.index import SceneIndex
 from mixline.tasks.base import StepResult, Task
-from mixline.tasks.coffee import rewards, success
+from mixline.tasks.coffee import rewards, success, terminations
 from mixline.tasks.coffee.config import CoffeeConfig
 from mixline.tasks.coffee.observation import OBS_DIM, coffee_observation
 from mixline.tasks.coffee.state import CoffeeState, StateBuffers, StateReader
@@ -189,28 +189,8 @@ class CoffeeTask(Task):
         return self.reader.read(self.last_actions)
 
     def failures(self, st: CoffeeState) -> dict[str, torch.Tensor]:
-        b, c = st.buffers, self.cfg
-        h = st.obj_height
-        dropped = (h < -c.fall_margin).any(1)
-        if c.stage != "grasp_lift":
-            # Once the objects should be in hand, letting go for a moment is a drop too.
-            must_hold = self.progress.stage_reached >= 1 if c.stage == "full" else True
-            self.unheld = torch.where(must_hold & ~self.in_hand(st).all(1), self.unheld + 1, 0)
-            dropped |= self.unheld > c.drop_grace_steps
-        return {
-            "dropped": dropped,
-            "cup_tipped": ~success.cup_upright(st, c.cup_fail_tilt_deg),
-            "ejected": (h > c.max_object_height).any(1),
-            "unsafe_pose": self.unsafe_pose(st),
-            # NaN/inf survive the sums; MuJoCo resets a diverging world itself (with a warning), so
-            # its clock jumps back to 0.
-            "physics_fault": (~torch.isfinite(b.qpos.sum(1) + b.qvel.sum(1))
-                              | (b.time < self.time_seen + 0.5 * c.control_dt)),
-        }
-
-    def unsafe_pose(self, st: CoffeeState) -> torch.Tensor:
-        elbow = st.q.view(-1, 2, 9)[:, :, 3] > self.elbow_limit  # joint 4 of each arm
-        return elbow.any(1) | (st.grip_pos[..., 2] < 0.0).any(1)
+        """(N,) bool per failure of `terminations.FAILURES`."""
+        return {t.name: t.fn(self, st) for t in terminations.FAILURES}
 
     def evaluate(self) -> StepResult:
         b = self.backend
@@ -253,7 +233,7 @@ class CoffeeTask(Task):
         held_long = prog.hold(now & (stage < 2), c.success_hold_steps)
         done = held_long
         # Reward context (before stage_reached advances: this step pays for the stage worked on).
-        ctx = {"fall": fails["dropped"] | fails["cup_tipped"] | fails["ejected"]}
+        ctx = {"fall": torch.stack([fails[k] for k in terminations.FALL_FAILURES]).any(0)}
         if 2 in need:
             stirring = extras["insert_now"] & (st.spoon_cup_force < c.stir_max_force) & (stage == 2)
             kept, swept = stirring & prog.was_stirring, prog.stir_angle.abs()
