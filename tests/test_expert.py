@@ -15,16 +15,25 @@ from mixline.data.state_bank import StateBank
 from mixline.evaluation import run_episodes, save_success_bank, wilson_interval
 from mixline.sim import scene
 from mixline.sim.franka import Q_MAX, Q_MIN
-from mixline.sim.kinematics import panda_fk
 
 
-def test_kinematics_match_the_dh_model_and_jacobian_is_the_derivative():
+def test_kinematics_match_the_simulated_panda_and_jacobian_is_the_derivative():
+    import mujoco
+
+    from mixline.sim.scene import build_coffee_model
     kin = PandaKinematics()
     g = torch.Generator().manual_seed(0)
     q = torch.rand(16, 7, generator=g, dtype=torch.float64) * 2 - 1
     pos, rot, jac = kin.fk_jac(q)
-    t = panda_fk(q, tcp=True)
-    assert torch.allclose(pos, t[:, :3, 3], atol=1e-12) and torch.allclose(rot, t[:, :3, :3], atol=1e-12)
+    m = build_coffee_model()
+    d = mujoco.MjData(m)
+    adr = [m.jnt_qposadr[m.joint(f"spoon_arm/joint{i}").id] for i in range(1, 8)]
+    site = m.site("spoon_arm/grip").id
+    for k in range(len(q)):  # the TCP ("grip" site) of the MJCF the same DH table generated
+        d.qpos[adr] = q[k].numpy()
+        mujoco.mj_kinematics(m, d)
+        assert np.linalg.norm(d.site_xpos[site] - scene.SPOON_BASE - pos[k].numpy()) < 1e-3
+        assert np.allclose(d.site_xmat[site].reshape(3, 3), rot[k].numpy(), atol=2e-3)
     eps = 1e-6
     for i in range(7):
         dq = torch.zeros(7, dtype=torch.float64)
