@@ -1,8 +1,8 @@
 """Record, or compare, a fixed coffee/grasp_lift trajectory: to tell where two code versions part.
 
-    python benchmarks/record_trajectory.py --out head.npz
-    PYTHONPATH=/path/to/other/checkout/src python benchmarks/record_trajectory.py --out old.npz
-    python benchmarks/record_trajectory.py --compare head.npz old.npz
+    python tools/record_trajectory.py --out head.npz
+    PYTHONPATH=/path/to/other/checkout/src python tools/record_trajectory.py --out old.npz
+    python tools/record_trajectory.py --compare head.npz old.npz
 
 16 envs, seed 0, the stage-1 cpu preset's env config (auto gripper with hold, per-arm rewards),
 120 steps alternating the shipped stage-1 policy's action and a random one (seed 0). Records, per

@@ -1,6 +1,6 @@
 """Where one coffee env step's time goes, at 64 envs (the issue-2 bench configuration).
 
-    python benchmarks/env_step_parts.py [--threads 2] [--task coffee/grasp_lift] [--compiled] [--cold-cache]
+    python tools/env_step_parts.py [--threads 2] [--task coffee/grasp_lift] [--compiled] [--cold-cache]
 
 Times, per batch step (best of 5 rounds of 60 steps): the action check and mapping, `backend.step`
 (physics with the post-step kinematics and buffer copies), `task.evaluate`, `task.observe`, and a

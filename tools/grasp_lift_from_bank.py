@@ -1,7 +1,7 @@
 """From which states along the scripted expert's episodes a coffee/grasp_lift policy can finish:
 to tell whether a stuck arm fails at the approach, the grasp or the lift.
 
-    python benchmarks/grasp_lift_from_bank.py RUN_DIR_OR_CHECKPOINT [--envs 64] [--episodes 512] [--seed 7]
+    python tools/grasp_lift_from_bank.py RUN_DIR_OR_CHECKPOINT [--envs 64] [--episodes 512] [--seed 7]
 
 Every episode starts from a state of the run's start bank (the states along expert episodes that
 `mixline train` built, env.state_bank); the policy acts as `mixline eval` runs it (deterministic,

@@ -1,6 +1,6 @@
 """How far each arm gets under a coffee/grasp_lift policy: to tell where a stage-1 run is stuck.
 
-    python benchmarks/grasp_lift_arms.py RUN_DIR_OR_CHECKPOINT [--envs 64] [--steps 600] [--seed 123]
+    python tools/grasp_lift_arms.py RUN_DIR_OR_CHECKPOINT [--envs 64] [--steps 600] [--seed 123]
 
 Runs the policy as `mixline eval` does (deterministic, the wait rule as trained, the env config it
 was trained with, from the home pose) and prints, per arm:
