@@ -213,3 +213,32 @@ def test_a_resumed_steps_wall_clock_counts_every_session():
                "attempts": [{"wall_clock_s": 500.0}, {"wall_clock_s": 300.0}]}
     assert step_seconds(retried) == 800.0
     assert step_seconds({"step_wall_s": 15.6, "wall_clock_s": 15.5}) == 15.6  # an evaluation: its own time
+
+
+def test_report_stages_collects_one_stage_over_recipe_runs(tmp_path, capsys):
+    """`mixline report stages insert RUN...`: each run's final evaluation is the `success`, its
+    rolling training figure stays under a `train` key; an unfinished run is a one-line error."""
+    runs = []
+    for seed, ok in ((1, 250), (2, 231)):
+        d = tmp_path / f"recipe-seed{seed}"
+        (d / "steps").mkdir(parents=True)
+        (d / "steps" / "2_train_insert.json").write_text(json.dumps(
+            {"stop": "heldout_target", "iterations": 300, "env_steps": 614400, "wall_clock_s": 420.0,
+             "heldout_best": 1.0, "rolling_success": 0.97, "retries": 0}))
+        (d / "steps" / "2_eval_insert.json").write_text(json.dumps(
+            {"success_rate": ok / 256, "success_ci95": [0.9, 1.0], "episodes": 256, "seed": seed + 800}))
+        (d / "steps" / "1_bank_for_insert.json").write_text(json.dumps(
+            {"source": "policy", "policy_rows": 256, "policy_success_rate": 1.0}))
+        (d / "report.json").write_text(json.dumps({"preset": "cpu", "stages": {"insert": {"seed": seed}},
+                                                   "provenance": {"commit": "abc"}}))
+        runs.append(str(d))
+    out = tmp_path / "stage-insert-seeds.json"
+    assert main(["report", "stages", "insert", *runs, "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert [r["seed"] for r in res["runs"]] == [1, 2] and res["runs"][1]["success"] == 231 / 256
+    assert res["at_least_0.9"] == 2 and res["runs"][0]["train_success_rolling"] == 0.97
+    assert res["runs"][0]["start_bank"]["source"] == "policy"
+    capsys.readouterr()
+    (tmp_path / "recipe-seed2" / "report.json").unlink()
+    assert main(["report", "stages", "insert", *runs, "--json", str(out)]) == 2
+    assert "not a finished mixline run" in capsys.readouterr().err

@@ -1,4 +1,5 @@
-"""`mixline report curves`: learning curves of one or more training runs as a PNG."""
+"""`mixline report curves`: learning curves of one or more training runs as a PNG.
+`mixline report stages`: one stage's figures over several recipe runs, as JSON."""
 from __future__ import annotations
 
 import argparse
@@ -20,10 +21,26 @@ def add_parser(subparsers) -> None:
     c.add_argument("--title", default="")
     c.add_argument("--x", choices=("minutes", "steps"), default="minutes",
                    help="x axis: wall-clock minutes, or env steps (for runs that ran under different loads)")
+    st = targets.add_parser(
+        "stages", help="one stage over several recipe runs (seeds): final success, training figures, as JSON",
+        description="Reads each `mixline run` folder's step results for STAGE (its training and its final "
+                    "evaluation on a seed no step used) and writes them, one row per run, to --json.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    st.add_argument("stage", choices=("grasp_lift", "insert", "stir"))
+    st.add_argument("runs", nargs="+", metavar="RUN_DIR", help="folders of finished mixline runs")
+    st.add_argument("--json", required=True, metavar="PATH")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
+    if args.report_target == "stages":
+        import json
+
+        from mixline.report.stage_seeds import write_stage_seeds
+        out = write_stage_seeds(args.stage, args.runs, args.json, "mixline " + " ".join(args.argv))
+        print(json.dumps({k: out[k] for k in ("stage", "seeds", "at_least_0.9")}
+                         | {"success": [r["success"] for r in out["runs"]]}))
+        return 0
     from mixline.report.curves import plot_runs
 
     if not args.out.lower().endswith(".png"):
