@@ -189,6 +189,10 @@ class CQLConfig:
     expectile: float = 0.7
     beta: float = 3.0
     max_weight: float = 100.0
+    # IQL's policy extraction: advantage-weighted log-likelihood of the data actions under a Gaussian
+    # around tanh(mean) ("log_prob"), or advantage-weighted squared error of tanh(mean) to them
+    # ("mse", CORL's deterministic IQL: the weighted form of the BC loss)
+    awr_loss: Literal["log_prob", "mse"] = "log_prob"
 
     def validate(self) -> None:
         require(self.num_critics >= 2, f"config key 'cql.num_critics' must be >= 2, got {self.num_critics}")
@@ -203,6 +207,8 @@ class CQLConfig:
         require(0 < self.expectile < 1, f"config key 'cql.expectile' must be in (0, 1), got {self.expectile}")
         require(self.beta >= 0 and self.max_weight > 0,
                 f"config keys 'cql.beta' must be >= 0 and 'cql.max_weight' > 0, got {self.beta}, {self.max_weight}")
+        require(self.awr_loss in ("log_prob", "mse"),
+                f"config key 'cql.awr_loss' must be log_prob or mse, got {self.awr_loss!r}")
         require(self.bc_weight >= 0, f"config key 'cql.bc_weight' must be >= 0, got {self.bc_weight}")
         require(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
                 f"config key 'cql.hidden' must be a non-empty list of positive sizes, got {self.hidden}")

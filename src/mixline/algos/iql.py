@@ -10,6 +10,8 @@ interface (`update`, `state_dict`, `actor`, `parameters`) and the same networks:
   exp(β·(Q'(s, a) − V(s))), clipped at `max_weight`, times log π(a | s) of the dataset action. π is a
   Gaussian around the actor's deterministic action tanh(mean) (CORL's form; the squashed density
   would be dominated by dataset actions at ±1), so the exported policy is the same module as CQL's.
+  With `awr_loss: mse` the weights multiply the squared error of tanh(mean) to the dataset action
+  instead (CORL's deterministic IQL; with all weights equal it is the BC loss).
 - `update` returns detached 0-dim tensors (no host read per update), as CQL's does.
 """
 from __future__ import annotations
@@ -103,7 +105,10 @@ class IQL:
         # policy: advantage-weighted regression on the dataset actions
         adv = q_target - v.detach()
         weight = torch.exp(cfg.beta * adv).clamp(max=cfg.max_weight)
-        actor_loss = -(weight * self.log_prob(obs, act)).mean()
+        if cfg.awr_loss == "mse":
+            actor_loss = (weight * ((torch.tanh(self.actor._dist(obs)[0]) - act) ** 2).sum(-1)).mean()
+        else:
+            actor_loss = -(weight * self.log_prob(obs, act)).mean()
         self._step(self.actor_opt, actor_loss, self.actor.parameters())
 
         with torch.no_grad():
