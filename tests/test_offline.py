@@ -359,6 +359,41 @@ def test_iql_prefers_the_better_actions_of_imperfect_data_where_bc_copies_their_
         torch.isfinite(v) for v in stats.values())
 
 
+def test_iql_mse_extraction_also_prefers_the_better_actions():
+    """awr_loss mse (advantage-weighted squared error): the same preference for the better data."""
+    from mixline.algos.cql import CQLConfig, make_offline_algo
+    data = _bandit()
+    torch.manual_seed(0)
+    cfg = CQLConfig(algo="iql", hidden=(32, 32), batch_size=256, actor_lr=3e-3, critic_lr=3e-3, reward_scale=1.0,
+                    beta=3.0, expectile=0.9, awr_loss="mse")
+    learner = make_offline_algo(cfg, 3, 2)
+    learner.actor.obs_norm.update(data["observations"])
+    g = torch.Generator().manual_seed(1)
+    for _ in range(1500):
+        idx = torch.randint(len(data["actions"]), (cfg.batch_size,), generator=g)
+        learner.update({k: v[idx] for k, v in data.items()})
+    assert float((learner.actor(data["observations"][:1])[0] - torch.tensor([0.5, 0.5])).norm()) < 0.25
+
+
+def test_absorbing_success_makes_the_success_step_terminal_with_its_value():
+    """cql.success absorbing: the last transition of each successful episode (a time-out) becomes
+    terminal and gains γ/(1 − γ) × the full task's per-step pay after success (its last stage
+    offset); failed episodes and the other transitions are unchanged."""
+    from mixline.tasks.coffee import rewards
+    from mixline.tasks.coffee.config import CoffeeConfig
+    from mixline.train.offline import absorbing_success
+    flat = {"terminals": np.array([False, False, False, False, True]),
+            "timeouts": np.array([False, True, False, True, False]),
+            "success": np.array([True, True, False, False, False]),
+            "rewards": np.ones(5, np.float32)}
+    meta = {"task": "coffee/full", "env_config": {"truncate_on_success": True}}
+    out = absorbing_success(flat, meta, 0.99)
+    tail = 0.99 / 0.01 * rewards.stage_offsets(CoffeeConfig(stage="full", truncate_on_success=True))[-1]
+    assert tail > 1000 and out["terminals"].tolist() == [False, True, False, False, True]
+    assert out["rewards"][1] == pytest.approx(1 + tail, rel=1e-5)
+    assert out["rewards"][[0, 2, 3, 4]].tolist() == [1, 1, 1, 1]
+
+
 def test_offline_cli_trains_iql_and_its_policy_evaluates_like_cqls(tmp_path, capsys):
     from mixline.cli import main
     from mixline.train.offline import load_offline_policy

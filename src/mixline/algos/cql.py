@@ -184,6 +184,11 @@ class CQLConfig:
     # actions down and the sampled backup then drags Q down with them)
     backup: Literal["sample", "mean"] = "sample"
     reward_scale: float = 0.01  # as PPO's: coffee/full pays up to ~70 per step (stage offsets)
+    # The last transition of a successful episode (a time-out: collection truncates at success):
+    # "timeout" bootstraps from the value of the next state, a state the data never hold as a
+    # current one; "absorbing" makes it terminal with the success state's value added exactly,
+    # γ/(1 − γ) × the task's per-step reward after success (the full task: its last stage offset)
+    success: Literal["timeout", "absorbing"] = "timeout"
     max_grad_norm: float = 0.0  # 0 = no clipping
     # IQL (algo: iql): V's expectile, the advantage weights' inverse temperature and their clip
     expectile: float = 0.7
@@ -207,6 +212,8 @@ class CQLConfig:
         require(0 < self.expectile < 1, f"config key 'cql.expectile' must be in (0, 1), got {self.expectile}")
         require(self.beta >= 0 and self.max_weight > 0,
                 f"config keys 'cql.beta' must be >= 0 and 'cql.max_weight' > 0, got {self.beta}, {self.max_weight}")
+        require(self.success in ("timeout", "absorbing"),
+                f"config key 'cql.success' must be timeout or absorbing, got {self.success!r}")
         require(self.awr_loss in ("log_prob", "mse"),
                 f"config key 'cql.awr_loss' must be log_prob or mse, got {self.awr_loss!r}")
         require(self.bc_weight >= 0, f"config key 'cql.bc_weight' must be >= 0, got {self.bc_weight}")

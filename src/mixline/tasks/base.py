@@ -34,6 +34,11 @@ class Task:
         """(action_dim,) bool: dims the task overwrites (the policy's values there have no effect)."""
         return None
 
+    def success_reward(self) -> float:
+        """Per-step reward of the state after success, were the episode to go on (offline learners
+        treat success as an absorbing state paying this; 0: nothing more to earn)."""
+        return 0.0
+
     # Attributes holding per-env bookkeeping: saved and restored by state_dict (checkpoints).
     state_attrs: tuple[str, ...] = ()
 

@@ -95,6 +95,8 @@ class OfflineRunner:
         self.cfg, self.run_dir, self.log = cfg, Path(run_dir), log or (lambda m: None)
         flat = load_flat(cfg.dataset)
         self.meta = dataset_meta(open_dataset(cfg.dataset))
+        if cfg.cql.success == "absorbing":
+            flat = absorbing_success(flat, self.meta, cfg.cql.gamma)
         self.data = {k: torch.as_tensor(flat[k]) for k in BATCH_KEYS}
         self.size = len(self.data["actions"])
         if self.size < 2:
@@ -195,6 +197,24 @@ class OfflineRunner:
 
     def close(self) -> None:
         self.runlog.close()
+
+
+def absorbing_success(flat: dict, meta: dict, gamma: float) -> dict:
+    """`flat` with the last transition of every successful episode made terminal, its reward plus
+    the discounted value of the absorbing success state: γ/(1 − γ) × the task's per-step reward
+    after success (`Task.success_reward`, from the dataset's task and env config)."""
+    from mixline.envs.registry import make_env
+    env = make_env(meta["task"], num_envs=1, **{k: v for k, v in meta.get("env_config", {}).items()
+                                                 if k not in ("num_threads",)})
+    try:
+        r_done = float(env.task.success_reward())
+    finally:
+        env.close()
+    last = flat["timeouts"] & flat["success"]
+    out = dict(flat)
+    out["terminals"] = flat["terminals"] | last
+    out["rewards"] = flat["rewards"] + (last * (gamma / (1.0 - gamma) * r_done)).astype(flat["rewards"].dtype)
+    return out
 
 
 def load_offline(path) -> dict:

@@ -87,6 +87,11 @@ class CoffeeTask(Task):
             rewards.prepare_constants(self.device)
             self._score_compiled = torch.compile(self._score, dynamic=False, **opts)
 
+    def success_reward(self) -> float:
+        """The full task pays its last stage offset per step once all stages are done (and stage
+        terms no more); a stage task's episode has nothing after its success."""
+        return rewards.stage_offsets(self.cfg)[-1] if self.cfg.stage == "full" else 0.0
+
     def passive_actions(self) -> torch.Tensor | None:
         if self.cfg.gripper != "auto":
             return None
