@@ -343,7 +343,7 @@ def test_iql_prefers_the_better_actions_of_imperfect_data_where_bc_copies_their_
     out = {}
     for algo in ("iql", "bc"):
         cfg = CQLConfig(algo=algo, hidden=(32, 32), batch_size=256, actor_lr=3e-3, critic_lr=3e-3, reward_scale=1.0,
-                        beta=3.0, expectile=0.9)
+                        beta=3.0, expectile=0.9, awr_loss="log_prob")
         learner = make_offline_algo(cfg, 3, 2)
         learner.actor.obs_norm.update(data["observations"])
         g = torch.Generator().manual_seed(1)
@@ -360,7 +360,8 @@ def test_iql_prefers_the_better_actions_of_imperfect_data_where_bc_copies_their_
 
 
 def test_iql_mse_extraction_also_prefers_the_better_actions():
-    """awr_loss mse (advantage-weighted squared error): the same preference for the better data."""
+    """awr_loss mse (advantage-weighted squared error, the default): the same preference for the
+    better data."""
     from mixline.algos.cql import CQLConfig, make_offline_algo
     data = _bandit()
     torch.manual_seed(0)

@@ -14,13 +14,14 @@ pytestmark = pytest.mark.timeout(600)
 def test_smoke_run_produces_every_artifact_and_resumes(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "run"
-    assert main(["run", "--preset", "smoke", "--out", str(out), "--seed", "3", "--with-baseline"]) == 0
+    algos = ["--set", "offline_algos=[iql,cql_bc,bc]"]  # the default is iql and bc
+    assert main(["run", "--preset", "smoke", "--out", str(out), "--seed", "3", "--with-baseline", *algos]) == 0
     first = capsys.readouterr()
     steps = json.loads(first.out.strip().splitlines()[-1])["steps"]
     expected = {"1_train_grasp_lift", "1_eval_grasp_lift", "1_bank_for_insert", "1_heldout_bank_for_insert",
                 "2_train_insert", "2_eval_insert", "2_bank_for_stir", "2_heldout_bank_for_stir", "3_train_stir",
-                "3_eval_stir", "4_collect", "5_offline_cql_bc", "5_offline_iql", "5_offline_bc", "6_train_ppo_full",
-                "7_eval_cql_bc", "7_eval_iql", "7_eval_bc", "7_eval_ppo_full", "7_eval_chain", "8_video"}
+                "3_eval_stir", "4_collect", "5_offline_iql", "5_offline_cql_bc", "5_offline_bc", "6_train_ppo_full",
+                "7_eval_iql", "7_eval_cql_bc", "7_eval_bc", "7_eval_ppo_full", "7_eval_chain", "8_video"}
     assert set(steps) == expected
     # one seed drives every step, each derived from it and recorded
     rep = json.loads((out / "report.json").read_text())
@@ -29,7 +30,7 @@ def test_smoke_run_produces_every_artifact_and_resumes(tmp_path, monkeypatch, ca
     assert json.loads((out / "train" / "grasp_lift" / "config.json").read_text())["run"]["seed"] == 3
     assert json.loads((out / "steps" / "1_bank_for_insert.json").read_text())["seed"] == 503
     assert json.loads((out / "steps" / "7_eval_chain.json").read_text())["seed"] == 1003
-    assert rep["overrides"] == ["seed=3", "baseline=true"] and rep["preset"] == "smoke"
+    assert rep["overrides"] == [algos[1], "seed=3", "baseline=true"] and rep["preset"] == "smoke"
     for s in ("grasp_lift", "insert", "stir"):
         assert rep["stages"][s]["final"]["episodes"] == 8 and rep["stages"][s]["final"]["seed"] == 803
     assert 0 <= rep["chain"]["success"] <= 1 and rep["offline"]["iql"]["episodes"] == 8
@@ -54,7 +55,7 @@ def test_smoke_run_produces_every_artifact_and_resumes(tmp_path, monkeypatch, ca
     for name in ("3_train_stir", "7_eval_cql_bc"):
         (out / "steps" / f"{name}.json").unlink()
     (out / "report.md").unlink()
-    assert main(["run", "--preset", "smoke", "--out", str(out), "--seed", "3", "--with-baseline"]) == 0
+    assert main(["run", "--preset", "smoke", "--out", str(out), "--seed", "3", "--with-baseline", *algos]) == 0
     again = capsys.readouterr().err
     assert "[1_train_grasp_lift] done earlier (cached)" in again and "[4_collect] done earlier (cached)" in again
     assert "[3_train_stir] ..." in again and "[7_eval_cql_bc] ..." in again
@@ -119,6 +120,9 @@ def test_run_set_overrides_reach_recipe_training_and_offline():
         with_overrides(RunRecipe(), ["collect_episode=3"])
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         with_overrides(RunRecipe(), ["nonsense"])
+    with pytest.raises(ConfigError, match="offline_algos.*distinct offline algorithms"):  # before any training
+        with_overrides(RunRecipe(), ["offline_algos=[iql,foo]"])
+    assert with_overrides(RunRecipe(), ["offline_algos=[cql,iql]"]).offline_algos == ["cql", "iql"]
 
 
 def _scripted_training(monkeypatch, heldout: list):

@@ -194,10 +194,12 @@ class CQLConfig:
     expectile: float = 0.7
     beta: float = 3.0
     max_weight: float = 100.0
-    # IQL's policy extraction: advantage-weighted log-likelihood of the data actions under a Gaussian
-    # around tanh(mean) ("log_prob"), or advantage-weighted squared error of tanh(mean) to them
-    # ("mse", CORL's deterministic IQL: the weighted form of the BC loss)
-    awr_loss: Literal["log_prob", "mse"] = "log_prob"
+    # IQL's policy extraction: advantage-weighted squared error of tanh(mean) to the data actions
+    # ("mse", CORL's deterministic IQL: the weighted form of the BC loss), or their advantage-weighted
+    # log-likelihood under a Gaussian around tanh(mean) ("log_prob"). On recipe seed 1's chained data
+    # (24k updates, 256 whole-task episodes): mse 254/256, log_prob 51/256, BC 245/256
+    # (docs/notebook/2026-12-18.md)
+    awr_loss: Literal["log_prob", "mse"] = "mse"
 
     def validate(self) -> None:
         require(self.num_critics >= 2, f"config key 'cql.num_critics' must be >= 2, got {self.num_critics}")

@@ -144,6 +144,7 @@ def write_report_json(pipe) -> Path:
            "offline": offline, "chain": _success(res.get("7_eval_chain")),
            "baseline_ppo_full": _success(res.get("7_eval_ppo_full")),
            "wall_s_total": round(sum(step_seconds(v) for v in res.values()), 1),
+           "step_commits": {k: v.get("step_commit") for k, v in sorted(res.items())},
            "provenance": current()}
     path = pipe.out / "report.json"
     atomic_write_text(path, json.dumps(out, indent=1, default=str) + "\n")

@@ -28,6 +28,7 @@ import yaml
 
 from mixline.config import ConfigError, apply_overrides, preset_dir
 from mixline.data.atomic import atomic_write_text
+from mixline.train.provenance import current
 from mixline.workflows.collect import STAGE_ONLY_KEYS, CollectSpec, collect_dataset
 from mixline.workflows.evaluate import EvalSpec, evaluate
 from mixline.workflows.offline import OfflineSpec, learn_offline
@@ -55,9 +56,10 @@ class RunRecipe:
     num_envs: int = 64
     offline_preset: str = "cpu"
     offline_sets: tuple = ()
-    # offline learners of the dataset, each evaluated on the whole task: CQL with a BC term (CQL+BC),
-    # IQL, and BC, the baseline an offline-RL policy must beat
-    offline_algos: tuple = ("cql_bc", "iql", "bc")
+    # offline learners of the dataset, each evaluated on the whole task: IQL (the recipe's offline-RL
+    # policy; on seed 1's data 254/256, where CQL+BC reached 38/256) and BC, the baseline it must
+    # beat. Others by name, e.g. --set offline_algos=[iql,cql,cql_bc,bc]
+    offline_algos: tuple = ("iql", "bc")
     eval_episodes: int = 256
     eval_seed: int = -1  # whole-task evaluations (-1: derived from `seed`, see `seeds()`)
     eval_episode_length: int = 0  # whole-task episode length for collect and evaluations (0 = the task's)
@@ -72,6 +74,15 @@ class RunRecipe:
     # Folder with trained stage policies (<dir>/<stage>/policy_checkpoint.pt or a run folder per stage,
     # e.g. the shipped `checkpoints`): those stages are taken as given instead of trained.
     stage_policies: str = ""
+
+    def validate(self) -> None:
+        from mixline.config import require
+        from mixline.workflows.offline import ALGOS
+        algos = list(self.offline_algos)
+        require(bool(algos) and set(algos) <= set(ALGOS) and len(set(algos)) == len(algos),
+                f"run key 'offline_algos' must name distinct offline algorithms of {list(ALGOS)}, got {algos}")
+        require(self.collect_source in ("policies", "mixed"),
+                f"run key 'collect_source' must be policies or mixed, got {self.collect_source!r}")
 
     def seeds(self) -> dict[str, int]:
         """Every seed of the run, derived from `seed` (recorded in report.json). Training of each
@@ -147,6 +158,7 @@ class Pipeline:
         t0 = time.perf_counter()
         res = fn()
         res["step_wall_s"] = round(time.perf_counter() - t0, 1)
+        res["step_commit"] = current()["git_commit"]  # the code that produced this step
         atomic_write_text(path, json.dumps(res, indent=1, default=str))
         self.results[name] = res
         self.log(f"[{name}] finished in {res['step_wall_s']:.0f} s")
