@@ -409,3 +409,10 @@ def test_offline_cli_trains_iql_and_its_policy_evaluates_like_cqls(tmp_path, cap
     assert actor(torch.zeros(4, 3)).shape == (4, 2)
     assert main(["offline", "--run-dir", str(run), "--resume", "--quiet", "--set", "run.updates=60"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["updates"] == 60
+    # the slim policy checkpoint: the same actor at a fraction of the size, loaded like the run
+    slim = run / "policy_checkpoint.pt"
+    assert slim.stat().st_size < 0.5 * (run / "checkpoints" / "latest.pt").stat().st_size
+    slim_actor, _, slim_ckpt = load_offline_policy(slim)
+    full_actor = load_offline_policy(run / "checkpoints" / "latest.pt")[0]
+    x = torch.randn(5, 3)
+    assert torch.equal(slim_actor(x), full_actor(x)) and "value" not in slim_ckpt["algo"]

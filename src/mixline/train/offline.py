@@ -217,6 +217,15 @@ def absorbing_success(flat: dict, meta: dict, gamma: float) -> dict:
     return out
 
 
+def save_offline_policy(path, state: dict) -> Path:
+    """The slim checkpoint of an offline run's state (`OfflineRunner.state_dict()`): the actor, its
+    config and the dataset's metadata, loadable wherever the full checkpoint is (eval, collect,
+    play), a fraction of its size (for shipping under checkpoints/)."""
+    slim = {k: state[k] for k in ("format", "config", "model_spec", "dataset_meta", "elapsed_s")}
+    slim["algo"] = {"actor": state["algo"]["actor"], "steps": state["algo"]["steps"]}
+    return checkpoint.save_raw(path, slim)
+
+
 def load_offline(path) -> dict:
     """An offline checkpoint (file or run folder), safely loaded."""
     p = Path(path)

@@ -40,6 +40,7 @@ class OfflineResult:
     dataset: str
     last: dict = field(default_factory=dict)  # the last logged metrics
     policy: str = ""
+    policy_checkpoint: str = ""  # the slim checkpoint (actor, config, dataset metadata)
     onnx: str | None = None
     world_size: int = 1
     ranks_in_sync: bool = True
@@ -79,7 +80,7 @@ def learn_offline(spec: OfflineSpec) -> OfflineResult | None:
     """Learn as `spec` says. Under torchrun every rank calls this; ranks other than 0 return None."""
     from mixline import distributed
     from mixline.train.export import export_onnx, export_torchscript
-    from mixline.train.offline import OfflineRunner
+    from mixline.train.offline import OfflineRunner, save_offline_policy
 
     distributed.init_from_env()  # torchrun: data-parallel over dataset shards (CPU: gloo)
     quiet = spec.quiet or not distributed.is_main()
@@ -102,10 +103,12 @@ def learn_offline(spec: OfflineSpec) -> OfflineResult | None:
     reason, in_sync = train_to_end(runner, bar, progress)
     if not distributed.is_main():
         return None
+    save_offline_policy(run_dir / "policy_checkpoint.pt", runner.state_dict())
     ts = export_torchscript(runner.algo.actor, run_dir / "policy.pt")
     onnx = export_onnx(runner.algo.actor, run_dir / "policy.onnx")
     return OfflineResult(run_dir=str(run_dir), algo=cfg.cql.algo, stop=reason, updates=runner.steps,
                          wall_clock_s=round(runner.elapsed_s, 1), dataset=cfg.dataset,
                          last=runner.history[-1] if runner.history else {}, policy=str(ts),
+                         policy_checkpoint=str(run_dir / "policy_checkpoint.pt"),
                          onnx=str(onnx) if onnx else None, world_size=distributed.world_size(),
                          ranks_in_sync=in_sync)
