@@ -286,6 +286,112 @@ def test_per_arm_actors_leave_a_locked_arm_untouched(tmp_path):
     assert mu.shape == (3, 2) and torch.allclose(mu[:, 1:], runner.model.actors[1](runner.model.obs_norm(obs)))
 
 
+def _lock_cfg(phases: list, iterations: int):
+    return build("toy/reach", {"run": {"num_envs": 16, "max_iterations": iterations},
+                               "ppo": {"hidden": [16], "horizon": 8, "epochs": 2, "minibatches": 2, "shared": False,
+                                       "actor_per_arm": True, "lr": 3e-3},
+                               "wait": {"phases": phases}})
+
+
+def test_an_arm_locked_after_it_learned_stays_bit_identical(tmp_path):
+    """The paper's order: x learns first, then x is locked while y learns. x's actor and log-std
+    must not move in y's phase, although Adam holds x's moments from its own phase."""
+    phases = [{"name": "x", "learn": ["x"], "max_iterations": 2}, {"name": "y", "learn": ["y"], "max_iterations": 3},
+              {"name": "xy", "learn": ["x", "y"]}]
+    runner = OnPolicyRunner(_lock_cfg(phases, 6), tmp_path / "lock", env=ToyReach(16), writer=False)
+    for _ in range(2):
+        runner.train_iteration()
+    assert runner.wait.phase_name == "y"
+    x_before = [p.detach().clone() for p in runner.model.actors[0].parameters()]
+    y_before = [p.detach().clone() for p in runner.model.actors[1].parameters()]
+    std_before = runner.model.log_std.detach().clone()
+    for _ in range(3):
+        runner.train_iteration()
+    assert runner.wait.phase_name == "xy"
+    assert all(torch.equal(b, a) for b, a in zip(x_before, runner.model.actors[0].parameters()))
+    assert runner.model.log_std[0] == std_before[0] and runner.model.log_std[1] != std_before[1]
+    assert any(not torch.equal(b, a) for b, a in zip(y_before, runner.model.actors[1].parameters()))
+    runner.train_iteration()  # unlocked again: x learns
+    assert any(not torch.equal(b, a) for b, a in zip(x_before, runner.model.actors[0].parameters()))
+    runner.close()
+
+
+def test_a_locked_arm_that_plays_applies_its_deterministic_action(tmp_path):
+    phases = [{"name": "y", "learn": ["y"], "locked": "play"}]
+    env = ToyReach(16)
+    runner = OnPolicyRunner(_lock_cfg(phases, 1), tmp_path / "play", env=env, writer=False)
+    applied = []
+    step = env.step
+    env.step = lambda a: (applied.append(a.clone()), step(a))[1]
+    runner.rollout()
+    mu, sampled = runner.storage.mu, runner.storage.actions
+    for t, a in enumerate(applied):
+        assert torch.equal(a[:, 0], mu[t][:, 0])  # x: the policy's mean, as the rollout computed it
+        assert torch.equal(a[:, 1], sampled[t][:, 1])  # y: its sampled, explored action
+    held = OnPolicyRunner(_lock_cfg([{"name": "y", "learn": ["y"]}], 1), tmp_path / "hold", env=ToyReach(16),
+                          writer=False)
+    assert held.wait.play_mask() is None and runner.wait.play_mask().tolist() == [1.0, 0.0]
+    runner.close()
+    held.close()
+
+
+def test_phases_advance_on_the_phase_measure_and_resume_inside_their_phase(tmp_path):
+    """A grasp phase counts the task's info["grasped"] of its learning arm, not the lift sub-goal;
+    the phase, its start and its episode record travel in the checkpoint."""
+    from mixline.train import checkpoint
+
+    class Grasping(ToyReach):  # x "grasps" in every episode, nothing is ever "lifted"
+        def step(self, a):
+            out = super().step(a)
+            info = out[-1]
+            info["grasped"] = torch.tensor([[True, False]]).expand(self.num_envs, 2)
+            info["subgoal"] = torch.zeros((self.num_envs, 2), dtype=torch.bool)
+            return out
+
+    phases = [{"name": "x_grasp", "learn": ["x"], "measure": "grasped", "advance_success": 0.9},
+              {"name": "y", "learn": ["y"], "max_iterations": 50}, {"name": "xy", "learn": ["x", "y"]}]
+    cfg = _lock_cfg(phases, 8)
+    runner = OnPolicyRunner(dataclasses.replace(cfg, wait=dataclasses.replace(cfg.wait, window=16)),
+                            tmp_path / "g", env=Grasping(16, episode_length=4), writer=False)
+    for _ in range(3):
+        runner.train_iteration()
+    assert runner.wait.phase_name == "y" and runner.history[0]["rollout/grasped_x"] == 1.0
+    runner.save()
+    runner.close()
+    resumed = OnPolicyRunner(runner.cfg, tmp_path / "g", env=Grasping(16, episode_length=4), writer=False)
+    resumed.load_state_dict(checkpoint.load(tmp_path / "g"))
+    assert (resumed.wait.phase_name, resumed.wait.phase_start) == ("y", runner.wait.phase_start)
+    resumed.close()
+
+
+def test_the_papers_schedule_is_a_preset_key():
+    cfg = make_config("coffee/grasp_lift", "cpu", ["wait.schedule=paper"])
+    names = [p.name for p in cfg.wait.phase_list]
+    assert names == ["spoon_grasp", "cup_grasp", "lift"]
+    assert [p.measure for p in cfg.wait.phase_list] == ["grasped", "grasped", "subgoal"]
+    assert [p.locked for p in cfg.wait.phase_list][:2] == ["hold", "play"]
+    with pytest.raises(ConfigError, match="wait.schedule"):
+        make_config("coffee/grasp_lift", "cpu", ["wait.schedule=lock"])
+
+
+def test_the_coffee_task_reports_each_arms_grasp_before_its_lift():
+    """info["grasped"]: an arm's own object in both fingers; it comes before the lift sub-goal."""
+    from mixline.control.expert import CoffeeExpert
+    from mixline.envs.registry import make_env
+    env = make_env("coffee/grasp_lift", num_envs=4, seed=0, num_threads=1)
+    env.reset()
+    expert = CoffeeExpert(env)
+    first_grasp, first_lift = None, None
+    for t in range(400):
+        *_, info = env.step(expert.act())
+        if first_grasp is None and bool(info["grasped"].all()):
+            first_grasp = t
+        if first_lift is None and bool(info["subgoal"].all()):
+            first_lift = t
+    env.close()
+    assert first_grasp is not None and first_lift is not None and first_grasp < first_lift
+
+
 # -- per-arm credit ---------------------------------------------------------------------------------
 def _per_arm_update(rewards_y: torch.Tensor):
     """One PPO update of a fresh per-arm model on a fixed random batch whose y-arm rewards are

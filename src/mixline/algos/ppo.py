@@ -163,11 +163,15 @@ class PPO:
         return gae(storage.rewards, storage.values, storage.dones, last_values, self.cfg.gamma, self.cfg.lam)
 
     def update(self, storage: RolloutStorage, advantages: torch.Tensor, returns: torch.Tensor,
-               generator: torch.Generator, train_actor: bool = True) -> dict[str, float]:
+               generator: torch.Generator, train_actor: bool = True, frozen: list[int] = ()) -> dict[str, float]:
         """Epochs × minibatches of gradient steps; returns mean losses and statistics. With
         `train_actor` false only the critic learns (the actor's loss terms weigh 0, so its gradients
-        and Adam moments stay exactly 0, and the learning rate is not adapted to a KL of 0)."""
+        and Adam moments stay exactly 0, and the learning rate is not adapted to a KL of 0).
+        `frozen`: action groups (arms) locked by wait training; with per-arm actors their actor
+        networks and log-stds stay bit-identical (their loss terms are masked, and a zero gradient
+        alone would still move them by Adam's moments from an earlier phase)."""
         cfg, model = self.cfg, self.model
+        self._frozen = self._frozen_params(list(frozen))
         vn = model.value_norm
         vn.update(returns.reshape(-1, model.value_dim))  # value targets in the (updated) normalized space
         data = storage.flat(advantages=advantages, returns=returns)
@@ -241,6 +245,15 @@ class PPO:
         stats = torch.stack([surrogate, v_loss, entropy, bounds, kl, clip_frac]).detach()
         return loss, stats, gap
 
+    def _frozen_params(self, groups: list[int]):
+        """(actor parameters of the frozen groups, their log-std columns) or None."""
+        model = self.model
+        if not groups or model.groups is None:
+            return None
+        params = [p for k in groups for p in model.actors[k].parameters()]
+        cols = torch.tensor([c for k in groups for c in model.groups[k]], device=model.log_std.device)
+        return params, cols
+
     def _step(self, mb: dict[str, torch.Tensor], adapt: bool = True) -> tuple[torch.Tensor, bool]:
         """One gradient step; (its stats row, whether the step was applied)."""
         cfg, model = self.cfg, self.model
@@ -266,7 +279,16 @@ class PPO:
         grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm, foreach=True)
         applied = bool(torch.isfinite(loss) & torch.isfinite(grad_norm))
         if applied:
+            frozen = getattr(self, "_frozen", None)
+            if frozen is not None:
+                params, cols = frozen
+                for p in params:
+                    p.grad = None  # Adam skips them: no step, moments kept for when they learn again
+                kept = model.log_std.detach()[cols].clone()
             self.optimizer.step()
+            if frozen is not None:
+                with torch.no_grad():
+                    model.log_std[cols] = kept
         else:  # NaN never reaches the weights (nor Adam's moments): drop this minibatch's step
             self.skipped_steps += 1
             warnings.warn(f"PPO: non-finite loss or gradient, minibatch update skipped ({self.skipped_steps} so far)",

@@ -1,10 +1,14 @@
 """Wait training: which arms learn when, and the in-episode wait rule.
 
-A schedule is a list of phases, each naming the action groups (arms) that learn. Locked arms get
-zero actions, so their joint targets hold, and their action dims are masked out of the policy loss.
-A phase advances when the success rate of its learning arms over the last `window` finished
-episodes reaches `advance_success` (with at least `window` episodes seen in the phase), or when
-its `max_iterations` budget is spent; the last phase lasts to the end of training.
+A schedule is a list of phases, each naming the action groups (arms) that learn. A locked arm either
+holds (zero actions, so its joint targets hold) or plays its policy's deterministic action
+(`locked: play`, e.g. to take the grasp it learned in an earlier phase); either way its action dims
+are masked out of the policy loss and the learner leaves its parameters bit-identical
+(`frozen_groups`). A phase advances when the rate at which its learning arms all reach the phase's
+`measure` (the task's per-arm flag: "subgoal", e.g. object lifted in hand, or "grasped") over the
+last `window` finished episodes reaches `advance_success` (with at least `window` episodes seen in
+the phase), or when its `max_iterations` budget is spent; the last phase lasts to the end of
+training. `schedule: paper` is the Mixline paper's stage-1 schedule (`paper_phases`).
 
 In-episode rule (`hold`): an arm whose sub-goal holds now (the task's per-arm "subgoal" flag, e.g.
 its object lifted in hand) keeps still while another learning arm has not reached its own, so the
@@ -32,16 +36,21 @@ def current_subgoal(info: dict | None) -> torch.Tensor | None:
     return info["subgoal"] & ~info["done"].unsqueeze(-1)
 
 
+MEASURES = ("subgoal", "grasped")  # per-arm flags a task may report in info (N, groups)
+
+
 @dataclass(frozen=True)
 class WaitPhase:
     name: str
     learn: tuple[str, ...]  # action groups (arms) that act and learn
     advance_success: float = 1.0  # success rate of the learning arms that ends the phase (>1: never)
     max_iterations: int = 0  # budget in iterations; 0 = no budget
+    measure: str = "subgoal"  # the per-arm flag the phase's success counts (MEASURES)
+    locked: str = "hold"  # the other arms: hold their joint targets, or "play" their frozen policy
 
     @classmethod
     def from_dict(cls, d: dict) -> WaitPhase:
-        unknown = set(d) - {"name", "learn", "advance_success", "max_iterations"}
+        unknown = set(d) - {"name", "learn", "advance_success", "max_iterations", "measure", "locked"}
         if unknown:
             raise ConfigError(f"config key 'wait.phases': unknown phase key(s) {sorted(unknown)}")
         if "learn" not in d:
@@ -49,7 +58,17 @@ class WaitPhase:
         learn = d["learn"]
         learn = (learn,) if isinstance(learn, str) else tuple(learn)
         return cls(str(d.get("name", "+".join(learn))), learn, float(d.get("advance_success", 1.0)),
-                   int(d.get("max_iterations", 0)))
+                   int(d.get("max_iterations", 0)), str(d.get("measure", "subgoal")), str(d.get("locked", "hold")))
+
+
+def paper_phases(advance_success: float = 0.8, grasp_budget: int = 150) -> tuple[WaitPhase, ...]:
+    """The Mixline paper's stage-1 wait training on the coffee arms: the spoon arm learns to grasp
+    the spoon while the cup arm holds still; then the cup arm learns to grasp the cup while the spoon
+    arm plays its (frozen) policy, taking and keeping the spoon; then both learn the lift. The grasp
+    phases advance on the learning arm's grasp (both fingers on its object) or on their budget."""
+    return (WaitPhase("spoon_grasp", ("spoon_arm",), advance_success, grasp_budget, "grasped", "hold"),
+            WaitPhase("cup_grasp", ("cup_arm",), advance_success, grasp_budget, "grasped", "play"),
+            WaitPhase("lift", ("spoon_arm", "cup_arm")))
 
 
 @dataclass(frozen=True)
@@ -58,12 +77,25 @@ class WaitConfig:
     phases: tuple[WaitPhase, ...] = ()  # empty: one phase, every arm learning
     hold: bool = True  # the in-episode wait rule (needs a task with per-arm sub-goals)
     window: int = 100  # finished episodes the phase success rate is measured over
+    schedule: str = ""  # "paper": the paper's stage-1 phases (paper_phases) instead of `phases`
 
     def validate(self) -> None:
         require(self.window >= 1, f"config key 'wait.window' must be >= 1, got {self.window}")
+        require(self.schedule in ("", "paper"), f"config key 'wait.schedule' must be '' or paper, got "
+                                                f"{self.schedule!r}")
+        require(not (self.schedule and self.phases), "config keys 'wait.schedule' and 'wait.phases' exclude "
+                                                     "each other")
         for p in self.phases:
             require(len(p.learn) >= 1, f"config key 'wait.phases': phase '{p.name}' learns no arm")
             require(p.max_iterations >= 0, f"config key 'wait.phases': phase '{p.name}' has a negative budget")
+            require(p.measure in MEASURES, f"config key 'wait.phases': phase '{p.name}' measure must be one of "
+                                           f"{list(MEASURES)}, got {p.measure!r}")
+            require(p.locked in ("hold", "play"), f"config key 'wait.phases': phase '{p.name}' locked must be "
+                                                  f"hold or play, got {p.locked!r}")
+
+    @property
+    def phase_list(self) -> tuple[WaitPhase, ...]:
+        return paper_phases() if self.schedule == "paper" else self.phases
 
 
 class WaitSchedule:
@@ -77,7 +109,8 @@ class WaitSchedule:
         groups = groups or {"all": list(range(action_dim))}
         self.groups = groups
         names = list(groups)
-        phases = cfg.phases if cfg.mode == "on" and cfg.phases else (WaitPhase("all", tuple(names)),)
+        listed = cfg.phase_list
+        phases = listed if cfg.mode == "on" and listed else (WaitPhase("all", tuple(names)),)
         for p in phases:
             bad = [g for g in p.learn if g not in groups]
             if bad:
@@ -103,6 +136,22 @@ class WaitSchedule:
         learn = self.phases[self.phase].learn
         return torch.tensor([g in learn for g in self.names], device=self.device)
 
+    @property
+    def frozen_groups(self) -> list[int]:
+        """Indices of the groups locked in the current phase: the learner must not change them."""
+        learn = self.phases[self.phase].learn
+        return [k for k, g in enumerate(self.names) if g not in learn]
+
+    @property
+    def measure(self) -> str:
+        return self.phases[self.phase].measure
+
+    def play_mask(self) -> torch.Tensor | None:
+        """(A,) 1 where a locked arm plays its deterministic action this phase, or None."""
+        if self.phases[self.phase].locked != "play" or not self.frozen_groups:
+            return None
+        return self.group_cols[self.frozen_groups].sum(0) * self.trainable
+
     def masks(self, subgoal: torch.Tensor | None, num_envs: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(act, loss) masks (N, A): which action dims are applied, and which are trained on.
         `subgoal` (N, G) bool: per-arm sub-goal reached at the current state, or None."""
@@ -116,9 +165,9 @@ class WaitSchedule:
 
     # -- phase progress ---------------------------------------------------------------------
     def record(self, reached: torch.Tensor, success: torch.Tensor) -> None:
-        """Finished episodes: `reached` (E, G) sub-goals reached during each, `success` (E,) task
-        success. The phase's measure: all its learning arms reached their sub-goal (or, for a task
-        without sub-goals, task success)."""
+        """Finished episodes: `reached` (E, G) the phase's measure (`measure`) reached during each,
+        `success` (E,) task success. The phase's success: all its learning arms reached it (or, for a
+        task without per-arm flags, or the last phase with every arm learning, task success)."""
         learn = self.learning
         ok = success if reached is None or bool(learn.all()) else reached[:, learn].all(1)
         self.recent.extend(bool(x) for x in ok.tolist())

@@ -145,13 +145,16 @@ class OnPolicyRunner:
         obs = self.obs
         log_std = model.log_std.expand(n, -1)
         std = log_std.exp()
+        play = self.wait.play_mask()  # locked arms that play their frozen policy's deterministic action
+        measure = self.wait.measure  # the per-arm flag the phase's success counts
         for _ in range(cfg.horizon):
             act_mask, loss_mask = self.wait.masks(self.subgoal, n)
             mu, value = self._act(obs)
             actions = mu + std * torch.randn(mu.shape, generator=self.generator, device=self.device)
             log_prob = gaussian_log_prob(actions, mu, log_std, loss_mask, model.credit)
+            applied = actions * act_mask if play is None else actions * act_mask + mu * play
             t0 = time.perf_counter()
-            next_obs, reward, terminated, truncated, info = env.step(actions * act_mask)
+            next_obs, reward, terminated, truncated, info = env.step(applied)
             sim_s += time.perf_counter() - t0
             reward = self._credited(reward, info) * cfg.reward_scale
             done = info["done"]
@@ -164,7 +167,7 @@ class OnPolicyRunner:
                    rewards=reward, dones=done)
             for k, v in info["reward_terms"].items():
                 term_sums[k] = term_sums[k] + v.sum() if k in term_sums else v.sum()
-            sub = info.get("subgoal")
+            sub = info.get(measure)
             if sub is not None:
                 self.reached |= sub
             if "episode" in info:
@@ -184,7 +187,7 @@ class OnPolicyRunner:
         last_values = self._act(obs)[1]
         ep = {k: torch.cat(v) for k, v in episodes.items() if v}
         steps = cfg.horizon * n
-        return {"last_values": last_values, "episodes": ep, "sim_s": sim_s, "faults": faults,
+        return {"last_values": last_values, "episodes": ep, "sim_s": sim_s, "faults": faults, "measure": measure,
                 "terms": {k: float(v) / steps for k, v in term_sums.items()},
                 "failure_names": [k.split("/", 1)[1] for k in info if k.startswith("failure/")]}
 
@@ -213,7 +216,8 @@ class OnPolicyRunner:
         # after a warm start the critic learns alone first: advantages from an untrained critic
         # took the cloned policy apart within 40 iterations (docs/notebook/2026-12-18.md)
         train_actor = self.warm_start is None or self.iteration >= self.cfg.warm_start.critic_iterations
-        stats = self.ppo.update(self.storage, adv, ret, self.generator, train_actor=train_actor)
+        stats = self.ppo.update(self.storage, adv, ret, self.generator, train_actor=train_actor,
+                                frozen=self.wait.frozen_groups)
         self.ppo.remember(self.storage.obs)  # CQL+PPO without a dataset: D = earlier rollouts
         if self.warm_start is None:  # a cloned actor keeps the input statistics it was fitted with
             self.model.obs_norm.update(self.storage.obs)  # the next rollout and update see the new statistics
@@ -236,8 +240,8 @@ class OnPolicyRunner:
                            "rollout/return": float(ep["return"].mean()),
                            "rollout/length": float(ep["length"].float().mean()),
                            "rollout/success": float(ep["success"].float().mean())})
-            for k, name in enumerate(self.env.task.action_groups):
-                record[f"rollout/subgoal_{name}"] = float(ep["reached"][:, k].float().mean())
+            for k, name in enumerate(self.env.task.action_groups):  # the phase's per-arm measure
+                record[f"rollout/{ro['measure']}_{name}"] = float(ep["reached"][:, k].float().mean())
             for k, name in enumerate(ro["failure_names"]):
                 record[f"failure/{name}"] = float(ep["failure"][:, k].float().mean())
         if bank_start is not None:
@@ -261,6 +265,7 @@ class OnPolicyRunner:
             advanced = distributed.broadcast_object(advanced)
         if advanced:
             self.log(f"iteration {self.iteration}: wait phase -> {self.wait.phase_name}")
+            self.reached[:] = False  # running episodes count the new phase's measure from here
         self.history.append(record)
         r = self.cfg.run
         if r.eval_every and self.iteration % r.eval_every == 0:

@@ -231,6 +231,8 @@ class CoffeeTask(Task):
             lifted = success.arm_lifted_and_held(st, c.lift_height) & ~failure[:, None]
             extras["grasp_lift_now"] = lifted.all(1)
             extras["subgoal"] = lifted & (stage == 0)[:, None]
+            # per arm: its own object held by both fingers (the paper's wait-training grasp phases)
+            extras["grasped"] = st.held & ~failure[:, None] & (stage == 0)[:, None]
             now = torch.where(stage == 0, extras["grasp_lift_now"], now)
         if need & {1, 2}:
             extras["insert_now"] = success.inserted(st, c.insert_depth, c.upright_deg) & ~failure
