@@ -13,6 +13,8 @@ def test_mean_ci_uses_student_t_for_few_seeds():
     m, lo, hi = mean_ci([1.0, 2.0, 3.0])
     assert m == 2.0 and hi - m == pytest.approx(4.303 * 1.0 / 3**0.5)
     assert mean_ci([5.0]) == (5.0, 5.0, 5.0)
+    m, lo, hi = mean_ci([1.0, 0.2, 1.0], rate=True)  # a success rate: its interval stays in [0, 1]
+    assert (lo, hi) == (0.0, 1.0) and mean_ci([1.0, 0.2, 1.0])[1] < 0
 
 
 def test_smoke_ablation_trains_every_cell_and_reports(tmp_path, monkeypatch, capsys):

@@ -17,14 +17,19 @@ FINAL_FRACTION = 0.1  # "final" = mean over the last 10% of a run's iterations
 EVAL_FILE = "eval.json"  # in a run folder: `mixline eval --json` of its final policy
 
 
-def mean_ci(xs) -> tuple[float, float, float]:
-    """(mean, low, high) of the 95% t-interval of the mean (low = high = mean for one value)."""
+RATE_KEYS = ("success", "subgoal", "grasped")  # history keys of rates in [0, 1]
+
+
+def mean_ci(xs, rate: bool = False) -> tuple[float, float, float]:
+    """(mean, low, high) of the 95% t-interval of the mean (low = high = mean for one value); a
+    `rate`'s interval is clipped to [0, 1], the values a rate can take."""
     x = np.asarray(xs, dtype=float)
     m = float(x.mean())
     if len(x) < 2:
         return m, m, m
     half = T95.get(len(x) - 1, 1.96) * float(x.std(ddof=1)) / math.sqrt(len(x))
-    return m, m - half, m + half
+    lo, hi = m - half, m + half
+    return (m, max(lo, 0.0), min(hi, 1.0)) if rate else (m, lo, hi)
 
 
 def series(run_dir, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -119,7 +124,7 @@ def table(runs: dict, wall: dict) -> str:
     for task, algos in runs.items():
         for (key, label), (algo, dirs) in ((metric, a) for metric in metrics[task] for a in algos.items()):
             finals = finals_of[task, algo, key]
-            m, lo, hi = mean_ci(finals)
+            m, lo, hi = mean_ci(finals, rate=any(r in key for r in RATE_KEYS))
             steps = [steps_of[d] for d in dirs]
             minutes = [wall.get(str(d), float("nan")) / 60 for d in dirs]
             sd = float(np.std(finals, ddof=1)) if len(finals) > 1 else 0.0
