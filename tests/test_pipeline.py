@@ -151,6 +151,23 @@ def test_a_stalled_stage_is_retried_from_its_best_policy_with_a_fresh_seed(tmp_p
     assert [a["heldout_best"] for a in res["attempts"]] == [0.5, 0.7, 0.93]
 
 
+def test_a_stage_that_learned_nothing_is_retried_from_a_random_policy(tmp_path, monkeypatch):
+    from mixline.workflows.recipe import Pipeline, RunRecipe
+    calls = _scripted_training(monkeypatch, [0.0, 0.97])
+    res = Pipeline(RunRecipe(seed=2, stage_target=0.9), tmp_path, log=lambda m: None)._train_stage(
+        "insert", tmp_path / "train" / "insert", [])
+    assert [c["init_from"] for c in calls] == [None, None] and [c["seed"] for c in calls] == [None, 10_002]
+    assert res["retries"] == 1 and res["attempts"][1]["init_from"] is None
+
+
+def test_a_resumed_stage_runs_on_the_current_budget(tmp_path):
+    """Budget keys follow today's preset and overrides on resume; learning settings stay the run's."""
+    from mixline.workflows.recipe import Pipeline, RunRecipe
+    pipe = Pipeline(RunRecipe(train_sets={"insert": ["run.max_minutes=7"]}), tmp_path, log=lambda m: None)
+    assert pipe._budget("coffee/insert", []) == ("run.max_minutes=7.0", "run.max_iterations=20000")
+    assert pipe._budget("coffee/stir", [])[0] == "run.max_minutes=20.0"  # the cpu preset's
+
+
 def test_a_stage_that_stays_below_target_stops_the_recipe_with_a_message(tmp_path, monkeypatch):
     from mixline.workflows.recipe import Pipeline, RunRecipe, StageFailed
     _scripted_training(monkeypatch, [0.5, 0.6])

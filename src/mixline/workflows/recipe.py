@@ -166,14 +166,21 @@ class Pipeline:
 
     def _train(self, task: str, run_dir: Path, sets: list[str], seed: int | None = None,
                init_from: str | None = None) -> dict:
-        if (run_dir / "checkpoints" / "latest.pt").exists():  # cut off earlier: continue it
-            spec = TrainSpec(run_dir=str(run_dir), resume=True, quiet=True)
+        if (run_dir / "checkpoints" / "latest.pt").exists():  # cut off earlier: continue it, on today's budget
+            spec = TrainSpec(run_dir=str(run_dir), resume=True, quiet=True, sets=self._budget(task, sets))
         else:
             seed = self.r.seed if seed is None else seed
             spec = TrainSpec(task=task, preset=self.r.train_preset, run_dir=str(run_dir), init_from=init_from,
                              sets=(f"run.seed={seed}", *self.r.train_sets.get(task.split("/")[-1], []), *sets),
                              quiet=True)
         return _resumable(train(spec), f"training of {task} in {run_dir}")
+
+    def _budget(self, task: str, sets: list[str]) -> tuple[str, ...]:
+        """The budget keys (run.max_minutes, run.max_iterations) of a stage under the current preset
+        and overrides: a resumed stage runs on them (its learning settings stay its own)."""
+        from mixline.train.config import make_config
+        cfg = make_config(task, self.r.train_preset, [*self.r.train_sets.get(task.split("/")[-1], []), *sets])
+        return (f"run.max_minutes={cfg.run.max_minutes}", f"run.max_iterations={cfg.run.max_iterations}")
 
     def _train_stage(self, stage: str, run_dir: Path, sets: list[str]) -> dict:
         """A stage trained to its held-out target: a stalled run is continued from the best policy so
@@ -190,12 +197,14 @@ class Pipeline:
 
         while held(best()) is not None and held(best()) < r.stage_target and len(attempts) <= r.stage_retries:
             k = len(attempts)
-            src = Path(best()["run_dir"]) / "policy_checkpoint.pt"
+            # continue from the best policy so far; one that never succeeded held-out gives nothing to
+            # continue from (e.g. a policy that learned to hover short of the goal): a random policy
+            src = Path(best()["run_dir"]) / "policy_checkpoint.pt" if held(best()) > 0 else None
             retry_dir = run_dir.with_name(f"{stage}-retry{k}")
             self.log(f"[{stage}] held-out success {held(best()):.3f} < {r.stage_target}: retry {k} of "
-                     f"{r.stage_retries} from {src}, seed {r.seed + 10_000 * k}")
-            res = self._train(task, retry_dir, sets, seed=r.seed + 10_000 * k, init_from=str(src))
-            attempts.append({**res, "run_dir": str(retry_dir), "init_from": str(src)})
+                     f"{r.stage_retries} from {src or 'a random policy'}, seed {r.seed + 10_000 * k}")
+            res = self._train(task, retry_dir, sets, seed=r.seed + 10_000 * k, init_from=str(src) if src else None)
+            attempts.append({**res, "run_dir": str(retry_dir), "init_from": str(src) if src else None})
         chosen = best()
         if held(chosen) is not None and held(chosen) < r.stage_target:
             raise StageFailed(f"stage {stage}: held-out success {held(chosen):.3f} is below stage_target "

@@ -43,8 +43,11 @@ tasks:
   # (insert 64/64 with noise 0.1 and successes_only), but PPO from them learned to hover the spoon at
   # the cup's entry point (insert_approach 0.5 -> 2.2 per step, depth flat) and fell to 3% held-out
   # by iteration 200 (docs/notebook/2026-12-18.md): the reward, not the start, needs fixing first.
+  # 20 minutes each: seed 1 solved insert in 7 and stir in 5; seed 2's insert hovered at the cup's
+  # entry point with 0 held-out successes for 700 iterations (17 min). A stage that learned nothing
+  # in its budget is retried by the recipe from a random policy with a fresh seed.
   coffee/insert: &later_stage
-    run: {eval_every: 100, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
+    run: {eval_every: 100, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2, max_minutes: 20}
     ppo: {credit: per_arm}
     env: {<<: *coffee_env, auto_hold: true}
     wait: {phases: []}
