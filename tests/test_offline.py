@@ -336,25 +336,28 @@ def _bandit(n: int = 2048, seed: int = 0):
             "next_observations": obs, "terminals": torch.ones(n, dtype=torch.bool)}
 
 
-def test_iql_prefers_the_better_actions_of_imperfect_data_where_bc_copies_their_average():
+def _fit_bandit(algo: str, **kw):
+    """(the learned action at the bandit's state, the last update's statistics) after 1,500 updates."""
     from mixline.algos.cql import CQLConfig, make_offline_algo
     data = _bandit()
     torch.manual_seed(0)
-    out = {}
-    for algo in ("iql", "bc"):
-        cfg = CQLConfig(algo=algo, hidden=(32, 32), batch_size=256, actor_lr=3e-3, critic_lr=3e-3, reward_scale=1.0,
-                        beta=3.0, expectile=0.9, awr_loss="log_prob")
-        learner = make_offline_algo(cfg, 3, 2)
-        learner.actor.obs_norm.update(data["observations"])
-        g = torch.Generator().manual_seed(1)
-        for _ in range(1500):
-            idx = torch.randint(len(data["actions"]), (cfg.batch_size,), generator=g)
-            stats = learner.update({k: v[idx] for k, v in data.items()})
-        out[algo], out[f"{algo}_stats"] = learner.actor(data["observations"][:1])[0], stats
+    cfg = CQLConfig(algo=algo, hidden=(32, 32), batch_size=256, actor_lr=3e-3, critic_lr=3e-3, reward_scale=1.0,
+                    beta=3.0, expectile=0.9, **kw)
+    learner = make_offline_algo(cfg, 3, 2)
+    learner.actor.obs_norm.update(data["observations"])
+    g = torch.Generator().manual_seed(1)
+    for _ in range(1500):
+        idx = torch.randint(len(data["actions"]), (cfg.batch_size,), generator=g)
+        stats = learner.update({k: v[idx] for k, v in data.items()})
+    return learner.actor(data["observations"][:1])[0], stats
+
+
+def test_iql_prefers_the_better_actions_of_imperfect_data_where_bc_copies_their_average():
     best = torch.tensor([0.5, 0.5])
-    assert float((out["bc"] - best).norm()) > 0.5  # BC: the data's average action, near 0
-    assert float((out["iql"] - best).norm()) < 0.25  # IQL: close to the best action in the data
-    stats = out["iql_stats"]
+    bc, _ = _fit_bandit("bc")
+    iql, stats = _fit_bandit("iql", awr_loss="log_prob")
+    assert float((bc - best).norm()) > 0.5  # BC: the data's average action, near 0
+    assert float((iql - best).norm()) < 0.25  # IQL: close to the best action in the data
     assert {"loss/value", "iql/v_mean", "iql/weight_mean", "q/data_mean"} <= set(stats) and all(
         torch.isfinite(v) for v in stats.values())
 
@@ -362,18 +365,8 @@ def test_iql_prefers_the_better_actions_of_imperfect_data_where_bc_copies_their_
 def test_iql_mse_extraction_also_prefers_the_better_actions():
     """awr_loss mse (advantage-weighted squared error, the default): the same preference for the
     better data."""
-    from mixline.algos.cql import CQLConfig, make_offline_algo
-    data = _bandit()
-    torch.manual_seed(0)
-    cfg = CQLConfig(algo="iql", hidden=(32, 32), batch_size=256, actor_lr=3e-3, critic_lr=3e-3, reward_scale=1.0,
-                    beta=3.0, expectile=0.9, awr_loss="mse")
-    learner = make_offline_algo(cfg, 3, 2)
-    learner.actor.obs_norm.update(data["observations"])
-    g = torch.Generator().manual_seed(1)
-    for _ in range(1500):
-        idx = torch.randint(len(data["actions"]), (cfg.batch_size,), generator=g)
-        learner.update({k: v[idx] for k, v in data.items()})
-    assert float((learner.actor(data["observations"][:1])[0] - torch.tensor([0.5, 0.5])).norm()) < 0.25
+    iql, _ = _fit_bandit("iql", awr_loss="mse")
+    assert float((iql - torch.tensor([0.5, 0.5])).norm()) < 0.25
 
 
 def test_absorbing_success_makes_the_success_step_terminal_with_its_value():
