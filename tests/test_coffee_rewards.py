@@ -12,6 +12,7 @@ import mixline
 from mixline.config import ConfigError
 from mixline.control.grasp import grasp_waypoints
 from mixline.sim import scene
+from mixline.tasks.coffee import reward_table as RT
 from mixline.tasks.coffee import rewards as R
 from mixline.tasks.coffee import success
 from mixline.tasks.coffee.frames import grasp_frame
@@ -356,15 +357,15 @@ def test_fall_and_cup_tilt(st, cfg):
 
 # -- composition --------------------------------------------------------------------------------
 def test_full_task_stage_offsets_order_the_stages(st, cfg):
-    off = R.stage_offsets(cfg)
-    bounds = [R._bounds(cfg, names) for names in R.STAGE_TERMS] + [(0.0, 0.0)]
+    off = RT.stage_offsets(cfg)
+    bounds = [RT._bounds(cfg, names) for names in RT.STAGE_TERMS] + [(0.0, 0.0)]
     for k in range(3):  # worst of stage k+1 beats best of stage k
         assert off[k + 1] + bounds[k + 1][0] >= off[k] + bounds[k][1] + cfg.stage_bonus - 1e-9
     # On constructed states: the same physics state pays strictly more in a later stage.
     for s in (st, at_grasp(st), with_tip(at_grasp(st), (0.0, 0.0, 0.05))):
         totals = []
         for k in range(4):
-            terms = R.stage_rewards(s, cfg, torch.tensor([k]), {"stir_delta": torch.tensor([0.01])}, offset=True).terms
+            terms = RT.stage_rewards(s, cfg, torch.tensor([k]), {"stir_delta": torch.tensor([0.01])}, offset=True).terms
             assert float(terms["stage_offset"][0]) == pytest.approx(off[k])
             totals.append(f(torch.stack(list(terms.values())).sum(0)))
         assert increasing(totals), totals
@@ -377,7 +378,7 @@ def test_term_values_stay_in_their_declared_ranges(st, cfg):
                        actions=2 * torch.rand(1, 18, generator=gen) - 1,
                        spoon_tip=st.obj_pos[:, 1] + 0.06 * torch.rand(1, 3, generator=gen, dtype=torch.float64))
         ctx = {"stir_delta": torch.randn(1, generator=gen, dtype=torch.float64)}
-        for name, t in R.TERMS.items():
+        for name, t in RT.TERMS.items():
             v = f(t.fn(s, cfg, ctx))
             assert t.range[0] - 1e-9 <= v <= t.range[1] + 1e-9, name
 
@@ -393,11 +394,11 @@ def test_each_term_is_declared_once_with_the_config_keys_it_reads():
     from mixline.tasks.coffee import CoffeeConfig
     from mixline.tasks.coffee.terminations import FAILURES
     fields = {f.name: f.default for f in dataclasses.fields(CoffeeConfig)}
-    for t in R.TERMS.values():
+    for t in RT.TERMS.values():
         assert set(re.findall(r"cfg\.(\w+)", inspect.getsource(t.fn))) == set(t.params), t.name
         assert set(t.params) <= set(fields) and fields[f"w_{t.name}"] == t.weight, t.name
-    assert {k[2:] for k in fields if k.startswith("w_")} == set(R.TERMS)  # no weight without a term
-    names = [t.name for table in R.STAGE_TERMS for t in table]
+    assert {k[2:] for k in fields if k.startswith("w_")} == set(RT.TERMS)  # no weight without a term
+    names = [t.name for table in RT.STAGE_TERMS for t in table]
     assert names.count("held") == 2 and names.count("insert_depth") == 2  # one object in two stages
     for t in FAILURES:
         read = set(re.findall(r"cfg\.(\w+)|c\.(\w+)", inspect.getsource(t.fn)))
@@ -406,15 +407,15 @@ def test_each_term_is_declared_once_with_the_config_keys_it_reads():
 
 def test_arm_split_credits_each_arm_with_its_own_terms(st, cfg):
     stage = torch.tensor([0])
-    base = R.stage_rewards(st, cfg, stage, split_arms=True)
+    base = RT.stage_rewards(st, cfg, stage, split_arms=True)
     assert base.per_arm.shape == (1, 2)
     assert float(base.per_arm.sum()) == pytest.approx(float(torch.stack(list(base.terms.values())).sum()))
     g = st.grip_pos.clone()
     g[:, 1] += torch.tensor([0.0, 0.0, 0.3], dtype=g.dtype)  # only the cup arm's hand moves away
-    moved = R.stage_rewards(st.replace(grip_pos=g), cfg, stage, split_arms=True).per_arm
+    moved = RT.stage_rewards(st.replace(grip_pos=g), cfg, stage, split_arms=True).per_arm
     assert float(moved[0, 0]) == pytest.approx(float(base.per_arm[0, 0]))  # the spoon arm's share is untouched
     assert float(moved[0, 1]) < float(base.per_arm[0, 1]) - 0.1
-    assert R.stage_rewards(st, cfg, stage).per_arm is None  # computed only on request
+    assert RT.stage_rewards(st, cfg, stage).per_arm is None  # computed only on request
 
 
 @pytest.mark.parametrize("name", ["coffee/grasp_lift", "coffee/insert", "coffee/stir", "coffee/full"])
@@ -425,10 +426,10 @@ def test_env_reward_is_the_sum_of_the_reported_terms(name):
     for _ in range(3):
         _, reward, *_, info = env.step(torch.rand(2, 18, generator=env.generator) * 2 - 1)
     terms = info["reward_terms"]
-    on = lambda terms: {t.name for t in terms if R.weight(env.task.cfg, t.name) != 0}  # zero weights: skipped
-    expect = on(R.STAGE_TERMS[stage] + R.COMMON_TERMS)
+    on = lambda terms: {t.name for t in terms if RT.weight(env.task.cfg, t.name) != 0}  # zero weights: skipped
+    expect = on(RT.STAGE_TERMS[stage] + RT.COMMON_TERMS)
     if name == "coffee/full":
-        expect = on({t for table in R.STAGE_TERMS for t in table} | set(R.COMMON_TERMS)) | {"stage_offset"}
+        expect = on({t for table in RT.STAGE_TERMS for t in table} | set(RT.COMMON_TERMS)) | {"stage_offset"}
     assert set(terms) == expect
     assert torch.allclose(reward, torch.stack(list(terms.values())).sum(0).float())
     assert torch.allclose(info["group_reward"].sum(1), reward, atol=1e-5)  # the arms' shares add up
@@ -446,4 +447,4 @@ def test_weights_are_config_keys_of_any_sign():
         mixline.make_env("coffee/grasp_lift", 1, w_lift=float("nan"))
     with pytest.raises(ConfigError):
         mixline.make_env("coffee/grasp_lift", 1, w_lift="heavy")
-    assert np.isfinite(R.stage_offsets(env.task.cfg)).all()
+    assert np.isfinite(RT.stage_offsets(env.task.cfg)).all()

@@ -373,7 +373,7 @@ def test_absorbing_success_makes_the_success_step_terminal_with_its_value():
     """cql.success absorbing: the last transition of each successful episode (a time-out) becomes
     terminal and gains γ/(1 − γ) × the full task's per-step pay after success (its last stage
     offset); failed episodes and the other transitions are unchanged."""
-    from mixline.tasks.coffee import rewards
+    from mixline.tasks.coffee import reward_table
     from mixline.tasks.coffee.config import CoffeeConfig
     from mixline.train.offline import absorbing_success
     flat = {"terminals": np.array([False, False, False, False, True]),
@@ -382,7 +382,7 @@ def test_absorbing_success_makes_the_success_step_terminal_with_its_value():
             "rewards": np.ones(5, np.float32)}
     meta = {"task": "coffee/full", "env_config": {"truncate_on_success": True}}
     out = absorbing_success(flat, meta, 0.99)
-    tail = 0.99 / 0.01 * rewards.stage_offsets(CoffeeConfig(stage="full", truncate_on_success=True))[-1]
+    tail = 0.99 / 0.01 * reward_table.stage_offsets(CoffeeConfig(stage="full", truncate_on_success=True))[-1]
     assert tail > 1000 and out["terminals"].tolist() == [False, True, False, False, True]
     assert out["rewards"][1] == pytest.approx(1 + tail, rel=1e-5)
     assert out["rewards"][[0, 2, 3, 4]].tolist() == [1, 1, 1, 1]

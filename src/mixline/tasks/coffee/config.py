@@ -6,7 +6,7 @@ from dataclasses import dataclass, field, make_dataclass
 from typing import Literal
 
 from mixline.config import require
-from mixline.tasks.coffee.rewards import TERMS
+from mixline.tasks.coffee.reward_table import TERMS
 
 # One config key w_<term> per reward term, its default the weight in the term's table line.
 RewardWeights = make_dataclass("RewardWeights", [(f"w_{name}", float, field(default=t.weight))
@@ -75,7 +75,7 @@ class CoffeeConfig(RewardWeights):
     elbow_singularity_margin: float = 0.05
     drop_grace_steps: int = 10  # insert/stir: an object out of hand (hold_radius) this long has been dropped
     # Rewards: reward = sum of w_<term> * term over the stage's terms. The weights w_<term> are
-    # config keys declared by the term tables of rewards.py (RewardWeights); any finite number is
+    # config keys declared by the term tables of reward_table.py (RewardWeights); any finite number is
     # accepted (0 switches a term off, a flipped sign inverts it). Term parameters:
     collision_force: float = 50.0  # N: an arm contact above this counts as a collision
     insert_target_depth: float = 0.04  # m below the rim where insert_depth saturates

@@ -2,25 +2,20 @@
 
 Every term is a small pure function `term(st, cfg, ctx)` of a `CoffeeState`, returning an
 *unweighted* value, (N, 2) for terms of each arm (spoon arm, cup arm) and (N,) for terms of the
-scene. Each term is declared once, one line in the per-stage tables at the end (`STAGE_TERMS`,
-`COMMON_TERMS`): its function, default weight (the env config key `w_<name>` overrides it), value
-range and the config keys it reads. Penalties return non-negative magnitudes and carry negative
+scene. Each term is declared once, one line in the per-stage tables of `reward_table.py`: its
+function, default weight (the env config key `w_<name>` overrides it), value range and the config
+keys it reads. Penalties return non-negative magnitudes and carry negative
 weights. `ctx` holds what is
 not physics state: "fall" (N,) bool (the task's failure flags) and "stir_delta" (N,) (the change of
 |swept angle| this step, rad; 0 when not stirring) from `Progress.stir`. Table of terms:
 docs/tasks.md.
 
-`stage_rewards` picks each env's terms by the stage it works on, sums per-arm terms over the arms,
-and on request splits the reward by arm (each arm's own terms plus an equal share of the scene's:
-per-arm credit for PPO); in the full task it adds a stage offset so that any state of a later stage
-pays more per step than any state of an earlier one.
+The tables that declare each term's weight, range and config keys, and the reward they make, are in
+`reward_table.py`.
 """
 from __future__ import annotations
 
-import functools
 import math
-from collections.abc import Callable
-from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -326,149 +321,3 @@ def cup_tilt(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     """Cup tilt beyond upright_deg, rad."""
     tilt = torch.acos(st.cup_up[:, 2].clamp(-1, 1))
     return (tilt - math.radians(cfg.upright_deg)).clamp_min(0)
-
-
-class RewTerm(NamedTuple):
-    """One reward or penalty term: its function, default weight (env config key `w_<name>`
-    overrides it), the range of its unweighted value summed over the arms (bounds the stage
-    offsets; checked by the tests), and the config keys it reads."""
-    name: str
-    fn: Callable
-    weight: float
-    range: tuple[float, float]
-    params: tuple[str, ...] = ()
-
-
-# Terms shared by two stages are one object, listed in both.
-HELD = RewTerm("held", held, 1.0, (0, 2))
-INSERT_DEPTH = RewTerm("insert_depth", insert_depth, 4.0, (0, 1),
-                       ("insert_entry_height", "insert_target_depth", "upright_deg"))
-CUP_UPRIGHT = RewTerm("cup_upright", cup_upright, 1.0, (0, 1))
-
-STAGE_TERMS: tuple[tuple[RewTerm, ...], ...] = (
-    (  # stage 1, grasp_lift (the reference's weights, lift re-scaled; reach added)
-        RewTerm("distance", distance, 2.0, (0, 6)),
-        RewTerm("reach", reach, 2.0, (0, 2), ("reach_scale", "reach_lever")),
-        RewTerm("rotation", rotation, 0.5, (-2, 2)),
-        RewTerm("around", around_term, 0.25, (0, 3)),
-        # off by default (the reference reward); the cpu PPO preset turns it on
-        RewTerm("grasp_pose", grasp_pose, 0.0, (0, 2), ("grasp_pose_scale", "grasp_pose_lever")),
-        RewTerm("finger", finger, 5.0, (0, 2)),
-        RewTerm("lift", lift, 4.0, (0, 2), ("lift_height",)),
-    ),
-    (  # stage 2, insert
-        HELD,
-        RewTerm("insert_approach", insert_approach, 4.0, (0, 1), ("insert_entry_height", "insert_approach_scale")),
-        RewTerm("insert_xy", insert_xy, 3.0, (0, 1)),
-        RewTerm("insert_align", insert_align, 1.0, (0, 1)),
-        INSERT_DEPTH,
-        CUP_UPRIGHT,
-    ),
-    (  # stage 3, stir. insert_depth again: stir_inside alone is a step with no slope back, and PPO
-        # pulled the spoon out of the cup within the first 100 iterations (notebook 2026-12-17)
-        HELD,
-        INSERT_DEPTH,
-        RewTerm("stir_inside", stir_inside, 2.0, (0, 1), ("insert_depth", "upright_deg")),
-        # 20 left PPO holding the spoon still in the cup (docs/notebook/2026-12-17-and-before.md)
-        RewTerm("stir_progress", stir_progress, 60.0, (-STIR_SPEED_CLIP, STIR_SPEED_CLIP), ("control_dt",)),
-        RewTerm("stir_streak", stir_streak, 4.0, (0, 1), ("stir_turns",)),
-        RewTerm("stir_force", stir_force, -1.0, (0, FORCE_EXCESS_CLIP), ("stir_max_force",)),
-        RewTerm("cup_still", cup_still, -5.0, (0, CUP_SPEED_CLIP)),
-        CUP_UPRIGHT,
-    ),
-)
-COMMON_TERMS: tuple[RewTerm, ...] = (  # every stage
-    RewTerm("action", action, -0.01, (0, 18)),
-    RewTerm("collision", collision, -1.0, (0, 5), ("collision_force",)),
-    RewTerm("fall", fall, -10.0, (0, 1), ("fall_margin",)),
-    RewTerm("cup_tilt", cup_tilt, -2.0, (0, math.pi), ("upright_deg",)),
-)
-TERMS: dict[str, RewTerm] = {t.name: t for table in (*STAGE_TERMS, COMMON_TERMS) for t in table}
-
-
-def weight(cfg, name: str) -> float:
-    return getattr(cfg, f"w_{name}")
-
-
-def _bounds(cfg, terms: tuple[RewTerm, ...]) -> tuple[float, float]:
-    """Least and greatest weighted sum of `terms` over their ranges."""
-    lo = hi = 0.0
-    for t in terms:
-        w, (t_lo, t_hi) = weight(cfg, t.name), t.range
-        lo, hi = lo + min(w * t_lo, w * t_hi), hi + max(w * t_lo, w * t_hi)
-    return lo, hi
-
-
-@functools.lru_cache(maxsize=16)
-def stage_offsets(cfg) -> tuple[float, ...]:
-    """Per-step offset of stages 0..3 (3 = all done) in the full task: each stage starts where the
-    previous one's best ends, plus stage_bonus, so the worst state of stage k+1 out-pays the best of
-    stage k (penalties common to all stages excluded: they are equal on both sides)."""
-    bounds = [_bounds(cfg, terms) for terms in STAGE_TERMS] + [(0.0, 0.0)]
-    off = [0.0]
-    for k in range(3):
-        off.append(off[k] + bounds[k][1] - bounds[k + 1][0] + cfg.stage_bonus)
-    return tuple(off)
-
-
-@functools.lru_cache(maxsize=16)
-def _offsets_tensor(cfg, device) -> torch.Tensor:
-    return torch.tensor(stage_offsets(cfg), dtype=torch.float64, device=device)
-
-
-class StageRewards(NamedTuple):
-    terms: dict[str, torch.Tensor]  # weighted term -> (N,) float64, summed over the arms
-    per_arm: torch.Tensor | None  # (N, 2) float64 reward of each arm (with split_arms), sums to the total
-    total: torch.Tensor  # (N,) float64, the sum of the terms
-
-
-@functools.lru_cache(maxsize=64)
-def _weights(cfg, names: tuple[str, ...], device) -> torch.Tensor:
-    return torch.tensor([weight(cfg, n) for n in names], dtype=torch.float64, device=device)
-
-
-def _weighted_block(cfg, part: list, mask: torch.Tensor | None, device) -> torch.Tensor:
-    """The unweighted terms `part` [(name, (N,) or (N, 2))] stacked on a last axis and weighted,
-    zeroed where `mask` is false."""
-    w = _weights(cfg, tuple(n for n, _ in part), device)
-    if mask is not None:
-        w = w * mask.view(-1, *[1] * part[0][1].dim())
-    return torch.stack([v for _, v in part], dim=-1) * w
-
-
-def stage_rewards(st: CoffeeState, cfg, stage: torch.Tensor, ctx: dict | None = None,
-                  stages=(0, 1, 2), offset: bool = False, split_arms: bool = False) -> StageRewards:
-    """Weighted terms of the stage each env works on (`stage` (N,) long, 0..2, 3 = done), zero
-    elsewhere, plus the common penalties; with `offset`, the "stage_offset" term of the full task.
-    `stages`: the stages whose terms are computed (a stage task needs only its own). `split_arms`:
-    also each arm's reward: its own terms plus half of each scene term.
-
-    The terms are stacked and weighted in a few batched ops (a handful of small torch ops per term
-    cost more than the physics they score, docs/notebook/2026-12-17-and-before.md)."""
-    ctx = ctx or {}
-    multi = len(stages) > 1  # a stage task works on one stage only: no mask
-    groups = [(STAGE_TERMS[k], stage == k if multi else None) for k in stages] + [(COMMON_TERMS, None)]
-    arm_names, arm_blocks, scene_names, scene_blocks = [], [], [], []
-    for table, mask in groups:
-        arm, scene_ = [], []
-        for t in table:
-            if weight(cfg, t.name) == 0:  # switched off: not computed, not reported
-                continue
-            v = t.fn(st, cfg, ctx)
-            (arm if v.dim() == 2 else scene_).append((t.name, v))
-        for part, out_names, blocks in ((arm, arm_names, arm_blocks), (scene_, scene_names, scene_blocks)):
-            if part:
-                blocks.append(_weighted_block(cfg, part, mask, stage.device))
-                out_names.extend(n for n, _ in part)
-    if offset:
-        scene_blocks.append(_offsets_tensor(cfg, stage.device)[stage.clamp(0, 3)][:, None])
-        scene_names.append("stage_offset")
-    n = stage.shape[0]
-    arms = torch.cat(arm_blocks, -1) if arm_blocks else st.actions.new_zeros((n, 2, 0), dtype=torch.float64)
-    scene_ = torch.cat(scene_blocks, -1) if scene_blocks else arms.new_zeros((n, 0))
-    flat = torch.cat([arms.sum(1), scene_], 1)  # (N, K) each term summed over the arms
-    terms: dict[str, torch.Tensor] = {}
-    for name, col in zip(arm_names + scene_names, flat.unbind(1)):
-        terms[name] = terms[name] + col if name in terms else col  # a term of two stages: one entry
-    per_arm = arms.sum(-1) + 0.5 * scene_.sum(-1, keepdim=True) if split_arms else None
-    return StageRewards(terms, per_arm, flat.sum(1))

@@ -13,7 +13,7 @@ from mixline.sim import scene
 from mixline.sim.franka import FINGER_MAX
 from mixline.sim.index import SceneIndex
 from mixline.tasks.base import StepResult, Task
-from mixline.tasks.coffee import rewards, success, terminations
+from mixline.tasks.coffee import reward_table, rewards, success, terminations
 from mixline.tasks.coffee.config import CoffeeConfig
 from mixline.tasks.coffee.observation import OBS_DIM, coffee_observation
 from mixline.tasks.coffee.state import CoffeeState, StateBuffers, StateReader
@@ -90,7 +90,7 @@ class CoffeeTask(Task):
     def success_reward(self) -> float:
         """The full task pays its last stage offset per step once all stages are done (and stage
         terms no more); a stage task's episode has nothing after its success."""
-        return rewards.stage_offsets(self.cfg)[-1] if self.cfg.stage == "full" else 0.0
+        return reward_table.stage_offsets(self.cfg)[-1] if self.cfg.stage == "full" else 0.0
 
     def passive_actions(self) -> torch.Tensor | None:
         if self.cfg.gripper != "auto":
@@ -249,7 +249,7 @@ class CoffeeTask(Task):
             ctx["stir_turns"] = extras["stir_turns"]
             done = torch.where(stage == 2, extras["stir_turns"] >= c.stir_turns, held_long)
         reward_stage = torch.where(prog.stage_reached >= 3, 3, stage) if full else stage
-        terms, per_arm, total = rewards.stage_rewards(st, c, reward_stage, ctx, stages=sorted(need), offset=full,
+        terms, per_arm, total = reward_table.stage_rewards(st, c, reward_stage, ctx, stages=sorted(need), offset=full,
                                                       split_arms=c.group_rewards)
         if per_arm is not None:
             extras["group_reward"] = per_arm.float()  # (N, 2) in action_groups order
