@@ -349,7 +349,7 @@ def _fit_bandit(algo: str, **kw):
     for _ in range(1500):
         idx = torch.randint(len(data["actions"]), (cfg.batch_size,), generator=g)
         stats = learner.update({k: v[idx] for k, v in data.items()})
-    return learner.actor(data["observations"][:1])[0], stats
+    return learner.actor(data["observations"][:1])[0].detach(), stats
 
 
 def test_iql_prefers_the_better_actions_of_imperfect_data_where_bc_copies_their_average():
