@@ -104,3 +104,15 @@ def test_a_stage_policy_finds_its_held_out_bank_without_flags(tmp_path):
     assert heldout_bank(loaded) == str(tmp_path / "gone.npz")
     (tmp_path / "start_states_eval.npz").write_bytes(b"x")
     assert heldout_bank(loaded) == str(tmp_path / "start_states_eval.npz")
+
+
+def test_a_bank_given_to_eval_wins_over_the_one_beside_the_checkpoint(tmp_path):
+    import types
+
+    from mixline.workflows.evaluate import eval_env_config
+    (tmp_path / "start_states_eval.npz").write_bytes(b"x")
+    loaded = types.SimpleNamespace(path=str(tmp_path / "policy_checkpoint.pt"), task="coffee/insert",
+                                   env={"state_bank": "train.npz"}, cfg=types.SimpleNamespace(run=None))
+    assert eval_env_config(loaded, "coffee/insert", {}, None)["state_bank"] == str(tmp_path / "start_states_eval.npz")
+    assert eval_env_config(loaded, "coffee/insert", {"state_bank": "mine.npz"}, None)["state_bank"] == "mine.npz"
+    assert eval_env_config(loaded, "coffee/insert", {}, "flag.npz")["state_bank"] == "flag.npz"

@@ -305,9 +305,11 @@ def test_an_arm_locked_after_it_learned_stays_bit_identical(tmp_path):
     x_before = [p.detach().clone() for p in runner.model.actors[0].parameters()]
     y_before = [p.detach().clone() for p in runner.model.actors[1].parameters()]
     std_before = runner.model.log_std.detach().clone()
+    count = runner.model.obs_norm.count.clone()
     for _ in range(3):
         runner.train_iteration()
     assert runner.wait.phase_name == "xy"
+    assert torch.equal(runner.model.obs_norm.count, count)  # the shared normalizer waits too
     assert all(torch.equal(b, a) for b, a in zip(x_before, runner.model.actors[0].parameters()))
     assert runner.model.log_std[0] == std_before[0] and runner.model.log_std[1] != std_before[1]
     assert any(not torch.equal(b, a) for b, a in zip(y_before, runner.model.actors[1].parameters()))
@@ -362,6 +364,28 @@ def test_phases_advance_on_the_phase_measure_and_resume_inside_their_phase(tmp_p
     resumed.load_state_dict(checkpoint.load(tmp_path / "g"))
     assert (resumed.wait.phase_name, resumed.wait.phase_start) == ("y", runner.wait.phase_start)
     resumed.close()
+
+
+def test_evaluation_plays_a_locked_arm_as_training_does():
+    """A checkpoint taken in a play phase: mixline eval's actor applies the locked arm's
+    deterministic action too (not zero), and the learning arm's."""
+    import types
+
+    from mixline.train.actor import PolicyActor
+    wait = WaitSchedule(WaitConfig(phases=(WaitPhase("y", ("y",), locked="play"),)), {"x": [0], "y": [1]}, 2, None,
+                        "cpu")
+    policy = torch.nn.Linear(4, 2)
+    policy.obs_dim, policy.action_dim = 4, 2
+    obs = torch.randn(3, 4)
+    env = types.SimpleNamespace(last_obs=obs, last_info=None, num_envs=3, obs_dim=4, action_dim=2, name="toy",
+                                task=types.SimpleNamespace())
+    with torch.no_grad():
+        assert torch.equal(PolicyActor(env, policy, wait).act(), policy(obs))
+
+
+def test_a_play_phase_needs_one_actor_per_arm():
+    with pytest.raises(ConfigError, match="actor_per_arm"):
+        make_config("coffee/grasp_lift", "smoke", ["wait.schedule=paper", "ppo.actor_per_arm=false"])
 
 
 def test_the_papers_schedule_is_a_preset_key():

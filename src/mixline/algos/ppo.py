@@ -163,12 +163,12 @@ class PPO:
         return gae(storage.rewards, storage.values, storage.dones, last_values, self.cfg.gamma, self.cfg.lam)
 
     def update(self, storage: RolloutStorage, advantages: torch.Tensor, returns: torch.Tensor,
-               generator: torch.Generator, train_actor: bool = True, frozen: list[int] = ()) -> dict[str, float]:
+               generator: torch.Generator, train_actor: bool = True, frozen: list[list[int]] = ()) -> dict[str, float]:
         """Epochs × minibatches of gradient steps; returns mean losses and statistics. With
         `train_actor` false only the critic learns (the actor's loss terms weigh 0, so its gradients
         and Adam moments stay exactly 0, and the learning rate is not adapted to a KL of 0).
-        `frozen`: action groups (arms) locked by wait training; with per-arm actors their actor
-        networks and log-stds stay bit-identical (their loss terms are masked, and a zero gradient
+        `frozen`: the action columns of each arm locked by wait training; their log-stds, and with
+        per-arm actors their actor networks, stay bit-identical (their loss terms are masked, and a zero gradient
         alone would still move them by Adam's moments from an earlier phase)."""
         cfg, model = self.cfg, self.model
         self._frozen = self._frozen_params(list(frozen))
@@ -245,13 +245,18 @@ class PPO:
         stats = torch.stack([surrogate, v_loss, entropy, bounds, kl, clip_frac]).detach()
         return loss, stats, gap
 
-    def _frozen_params(self, groups: list[int]):
-        """(actor parameters of the frozen groups, their log-std columns) or None."""
+    def _frozen_params(self, frozen: list[list[int]]):
+        """(actor parameters of the frozen arms, their log-std columns) or None; `frozen`: each
+        locked arm's action columns. Only per-arm actors can be frozen whole (`ppo.actor_per_arm`;
+        a shared actor serves every arm, so the config refuses a `locked: play` phase without them);
+        the log-std columns are kept either way."""
         model = self.model
-        if not groups or model.groups is None:
+        if not frozen:
             return None
-        params = [p for k in groups for p in model.actors[k].parameters()]
-        cols = torch.tensor([c for k in groups for c in model.groups[k]], device=model.log_std.device)
+        locked = {tuple(sorted(c)) for c in frozen}
+        params = [p for cols, actor in zip(model.groups or [], getattr(model, "actors", []))
+                  if tuple(sorted(cols)) in locked for p in actor.parameters()]
+        cols = torch.tensor(sorted(c for g in frozen for c in g), device=model.log_std.device)
         return params, cols
 
     def _step(self, mb: dict[str, torch.Tensor], adapt: bool = True) -> tuple[torch.Tensor, bool]:

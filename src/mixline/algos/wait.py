@@ -77,14 +77,12 @@ class WaitConfig:
     phases: tuple[WaitPhase, ...] = ()  # empty: one phase, every arm learning
     hold: bool = True  # the in-episode wait rule (needs a task with per-arm sub-goals)
     window: int = 100  # finished episodes the phase success rate is measured over
-    schedule: str = ""  # "paper": the paper's stage-1 phases (paper_phases) instead of `phases`
+    schedule: str = ""  # "paper": the paper's stage-1 phases (paper_phases), replacing `phases`
 
     def validate(self) -> None:
         require(self.window >= 1, f"config key 'wait.window' must be >= 1, got {self.window}")
         require(self.schedule in ("", "paper"), f"config key 'wait.schedule' must be '' or paper, got "
                                                 f"{self.schedule!r}")
-        require(not (self.schedule and self.phases), "config keys 'wait.schedule' and 'wait.phases' exclude "
-                                                     "each other")
         for p in self.phases:
             require(len(p.learn) >= 1, f"config key 'wait.phases': phase '{p.name}' learns no arm")
             require(p.max_iterations >= 0, f"config key 'wait.phases': phase '{p.name}' has a negative budget")
@@ -141,6 +139,11 @@ class WaitSchedule:
         """Indices of the groups locked in the current phase: the learner must not change them."""
         learn = self.phases[self.phase].learn
         return [k for k, g in enumerate(self.names) if g not in learn]
+
+    @property
+    def frozen_columns(self) -> list[list[int]]:
+        """The action columns of each locked group."""
+        return [self.groups[self.names[k]] for k in self.frozen_groups]
 
     @property
     def measure(self) -> str:

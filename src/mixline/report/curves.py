@@ -5,7 +5,10 @@ import json
 from pathlib import Path
 
 SERIES = (("rollout/success_rolling", "task success (rolling)"), ("rollout/subgoal_spoon_arm", "spoon arm sub-goal"),
-          ("rollout/subgoal_cup_arm", "cup arm sub-goal"))
+          ("rollout/subgoal_cup_arm", "cup arm sub-goal"),
+          ("rollout/grasped_spoon_arm", "spoon arm grasp (wait phase)"),
+          ("rollout/grasped_cup_arm", "cup arm grasp (wait phase)"))
+LINES = ("-", "--", ":", "-.", (0, (1, 3)))  # one style per series
 
 
 def read_history(run_dir) -> list[dict]:
@@ -52,7 +55,7 @@ def plot_runs(runs: dict[str, str | Path], out, title: str = "", x: str = "minut
                 continue
             xs, vals = zip(*pts)
             vals = vals if key.endswith("rolling") else smooth(list(vals))
-            ax_s.plot(xs, vals, color=colour, ls=("-", "--", ":")[j], lw=1.5 if j == 0 else 1.0,
+            ax_s.plot(xs, vals, color=colour, ls=LINES[j], lw=1.5 if j == 0 else 1.0,
                       label=f"{label}: {name}")
         rets = [(x, r["rollout/return"]) for x, r in zip(t, h) if "rollout/return" in r]
         if rets:

@@ -45,7 +45,8 @@ class PolicyActor:
         if self.wait is None:
             return a
         act_mask, _ = self.wait.masks(current_subgoal(self.env.last_info), self.env.num_envs)
-        return a * act_mask
+        play = self.wait.play_mask()  # a locked arm that plays its policy, as in training
+        return a * act_mask if play is None else a * act_mask + a * play
 
 
 def wait_schedule(env, cfg, ckpt: dict, rule: str = "auto") -> WaitSchedule:

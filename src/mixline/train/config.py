@@ -123,11 +123,16 @@ def build(task: str, sections: dict, preset: str = "") -> TrainConfig:
     env = sections.get("env", {}) or {}
     if not isinstance(env, dict):
         raise ConfigError(f"config section 'env' must be a mapping, got {env!r}")
-    return TrainConfig(task=task, run=_section("run", RunConfig(), sections.get("run", {}) or {}),
-                       ppo=_section("ppo", PPOConfig(), sections.get("ppo", {}) or {}),
-                       wait=_section("wait", WaitConfig(), sections.get("wait", {}) or {}),
-                       env=dict(env), preset=preset,
-                       warm_start=_section("warm_start", WarmStartConfig(), sections.get("warm_start", {}) or {}))
+    cfg = TrainConfig(task=task, run=_section("run", RunConfig(), sections.get("run", {}) or {}),
+                      ppo=_section("ppo", PPOConfig(), sections.get("ppo", {}) or {}),
+                      wait=_section("wait", WaitConfig(), sections.get("wait", {}) or {}),
+                      env=dict(env), preset=preset,
+                      warm_start=_section("warm_start", WarmStartConfig(), sections.get("warm_start", {}) or {}))
+    plays = [p.name for p in cfg.wait.phase_list if p.locked == "play"] if cfg.wait.mode == "on" else []
+    if plays and not cfg.ppo.actor_per_arm:
+        raise ConfigError(f"wait phase(s) {plays} let a locked arm play its policy: that needs one actor per arm "
+                          "(ppo.actor_per_arm=true, ppo.shared=false), or a shared actor would change it")
+    return cfg
 
 
 def merge_sections(base: dict, over: dict) -> dict:

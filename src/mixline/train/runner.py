@@ -152,7 +152,7 @@ class OnPolicyRunner:
             mu, value = self._act(obs)
             actions = mu + std * torch.randn(mu.shape, generator=self.generator, device=self.device)
             log_prob = gaussian_log_prob(actions, mu, log_std, loss_mask, model.credit)
-            applied = actions * act_mask if play is None else actions * act_mask + mu * play
+            applied = actions * act_mask if play is None else actions * act_mask + mu.clamp(-1.0, 1.0) * play
             t0 = time.perf_counter()
             next_obs, reward, terminated, truncated, info = env.step(applied)
             sim_s += time.perf_counter() - t0
@@ -217,9 +217,11 @@ class OnPolicyRunner:
         # took the cloned policy apart within 40 iterations (docs/notebook/2026-12-18.md)
         train_actor = self.warm_start is None or self.iteration >= self.cfg.warm_start.critic_iterations
         stats = self.ppo.update(self.storage, adv, ret, self.generator, train_actor=train_actor,
-                                frozen=self.wait.frozen_groups)
+                                frozen=self.wait.frozen_columns)
         self.ppo.remember(self.storage.obs)  # CQL+PPO without a dataset: D = earlier rollouts
-        if self.warm_start is None:  # a cloned actor keeps the input statistics it was fitted with
+        # a cloned actor keeps the input statistics it was fitted with, and a locked arm those of its
+        # own phase (the normalizer is shared: new statistics would change a frozen arm's behaviour)
+        if self.warm_start is None and not self.wait.frozen_groups:
             self.model.obs_norm.update(self.storage.obs)  # the next rollout and update see the new statistics
         t2 = time.perf_counter()
         self.iteration += 1

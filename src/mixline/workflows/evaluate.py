@@ -91,7 +91,7 @@ def eval_env_config(loaded, task: str, overrides: dict, state_bank: str | None) 
     if task.split("/")[-1] not in ("insert", "stir"):
         env_kw.pop("state_bank", None)
         return env_kw
-    bank = state_bank or heldout_bank(loaded)
+    bank = state_bank or overrides.get("state_bank") or heldout_bank(loaded)  # given > beside > run's
     if bank:
         env_kw["state_bank"] = bank
     elif not env_kw.get("state_bank") or not Path(env_kw["state_bank"]).is_file():

@@ -198,11 +198,11 @@ class Pipeline:
         while held(best()) is not None and held(best()) < r.stage_target and len(attempts) <= r.stage_retries:
             k = len(attempts)
             # continue from the best policy so far; one that never succeeded held-out gives nothing to
-            # continue from (e.g. a policy that learned to hover short of the goal): a random policy
+            # continue from (e.g. a policy that learned to hover short of the goal): start afresh
             src = Path(best()["run_dir"]) / "policy_checkpoint.pt" if held(best()) > 0 else None
             retry_dir = run_dir.with_name(f"{stage}-retry{k}")
             self.log(f"[{stage}] held-out success {held(best()):.3f} < {r.stage_target}: retry {k} of "
-                     f"{r.stage_retries} from {src or 'a random policy'}, seed {r.seed + 10_000 * k}")
+                     f"{r.stage_retries} from {src or 'scratch (the preset start)'}, seed {r.seed + 10_000 * k}")
             res = self._train(task, retry_dir, sets, seed=r.seed + 10_000 * k, init_from=str(src) if src else None)
             attempts.append({**res, "run_dir": str(retry_dir), "init_from": str(src) if src else None})
         chosen = best()
