@@ -161,8 +161,6 @@ def test_collect_chains_trained_policies_mixed_with_the_expert(tmp_path, capsys)
     assert meta["env_config"]["gripper"] == "auto"  # the policies' training config
 
 
-@pytest.mark.xfail(strict=True, reason="checkpoints/ were trained before the joint-limit fix (docs/physics.md) "
-                   "and fail on the new model (docs/notebook/2026-12-18.md); retrained by the recipe, issue 25")
 def test_shipped_stage_policies_chained_solve_the_full_task(tmp_path):
     # Regression for the whole chain: stage k+1's shipped policy takes over at stage k's success.
     import json

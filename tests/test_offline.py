@@ -293,15 +293,13 @@ def test_actor_hidden_sizes_the_actor_only_and_survives_export(tmp_path):
         build_offline("d", {"cql": {"actor_hidden": ["a"]}})
 
 
-@pytest.mark.xfail(strict=True, reason="checkpoints/ were trained before the joint-limit fix (docs/physics.md) "
-                   "and fail on the new model (docs/notebook/2026-12-18.md); retrained by the recipe, issue 25")
 def test_shipped_whole_task_policy_solves_the_full_task(capsys):
     # Regression for checkpoints/whole_task: it builds its own 77-entry env (observe_stage) from the
-    # env config it carries and solves most short evaluations (7/8 measured on this seed).
+    # env config it carries and solves most short evaluations.
     from pathlib import Path
 
     from mixline.cli import main
-    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "whole_task" / "cql_checkpoint.pt"
+    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "whole_task" / "policy_checkpoint.pt"
     assert main(["eval", str(ckpt), "--episodes", "8", "--num-envs", "8", "--seed", "7", "--threads", "1",
                  "--json", "--quiet"]) == 0
     r = json.loads(capsys.readouterr().out)

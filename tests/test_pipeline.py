@@ -62,8 +62,6 @@ def test_smoke_run_produces_every_artifact_and_resumes(tmp_path, monkeypatch, ca
     assert (out / "report.md").is_file()
 
 
-@pytest.mark.xfail(strict=True, reason="checkpoints/ were trained before the joint-limit fix (docs/physics.md) "
-                   "and fail on the new model (docs/notebook/2026-12-18.md); retrained by the recipe, issue 25")
 def test_run_with_given_stage_policies_skips_their_training(tmp_path, monkeypatch, capsys):
     # The shipped stage policies stand in for stage training; the chain (c) then solves the task.
     from pathlib import Path

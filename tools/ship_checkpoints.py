@@ -34,6 +34,12 @@ def main() -> None:
     report = json.loads((run / "report.json").read_text())
     steps = {p.stem: json.loads(p.read_text()) for p in (run / "steps").glob("*.json")}
     command = " ".join(["mixline", *report["provenance"]["argv"][1:]])
+    # run folders in the step results are relative to where the recipe ran: check them all first
+    needed = [Path(steps[f"{k + 1}_train_{s}"]["run_dir"]) / "policy_checkpoint.pt" for k, s in enumerate(STAGES)]
+    needed.append(run / "offline" / args.algo / "policy_checkpoint.pt")
+    missing = [str(p) for p in needed if not p.is_file()]
+    if missing:
+        raise SystemExit(f"ship_checkpoints: missing {missing} (run this from the folder the recipe ran in)")
     for k, s in enumerate(STAGES):
         train, final = steps[f"{k + 1}_train_{s}"], steps[f"{k + 1}_eval_{s}"]
         src = Path(train["run_dir"])
@@ -53,14 +59,17 @@ def main() -> None:
                      f"{STAGES[k - 1]} policy on seed {b['seed']}), `start_states_eval.npz` (held-out: the same "
                      f"policy on seed {steps[f'{k}_heldout_bank_for_{s}']['seed']}); `mixline eval` finds the "
                      "held-out bank beside the checkpoint.\n")
-        commit = train.get("step_commit") or "in the run's provenance.json"
+        prov = json.loads((src / "provenance.json").read_text()) if (src / "provenance.json").is_file() else [{}]
+        prov = prov[0] if isinstance(prov, list) else prov  # a resumed run lists every session's
+        commit = train.get("step_commit") or prov.get("git_commit", "unknown")[:7]
         start = "a behaviour-cloned scripted expert (the cpu preset's warm start)" if train.get("warm_start") \
             else "a random policy"
         (dst / "README.md").write_text(
             f"# coffee/{s} stage policy (PPO)\n\n"
             f"- Final evaluation (`eval.json`, 256 episodes, a seed no training step used): {_figure(final)}.\n\n"
             f"      mixline eval checkpoints/{s}\n\n"
-            f"- Trained by the recipe: `{command}` (stage {k + 1}; PPO from {start}), {train['iterations']} "
+            f"- Trained by the recipe (`mixline run` in `{run}`, last invoked as `{command}`; stage {k + 1}; "
+            f"PPO from {start}), {train['iterations']} "
             f"iterations, {train['env_steps']:,} env steps, {train['wall_clock_s']:.0f} s of training on dev-2c "
             f"(2 vCPUs); selected at iteration {train['selected_iteration']} by held-out success "
             f"{train['heldout_best']}; commit {commit}.\n"
