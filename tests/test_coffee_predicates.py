@@ -1,13 +1,17 @@
 """Insert and stir predicates on constructed states: tip inside vs beside the cup, upright vs
-tilted, held vs merely touching, one full turn vs half a turn or back-and-forth."""
+tilted, held vs merely touching, arms apart vs close, one full turn vs half a turn or
+back-and-forth; the arms' clearance against MuJoCo's own geom distances."""
 import math
 
+import mujoco
+import numpy as np
 import pytest
 import torch
 
 import mixline
-from mixline.sim import scene
+from mixline.sim import franka, scene
 from mixline.tasks.coffee import success
+from mixline.tasks.coffee.state import segment_distance
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +65,53 @@ def test_insert_needs_upright_cup_and_both_objects_held(base_state):
     touching = st.finger_contact.clone()
     touching[:, 0, 1] = False  # spoon touched by one finger only
     assert not success.inserted(st.replace(finger_contact=touching), 0.01, 20)[0]
+
+
+def test_insert_needs_the_arms_apart(base_state):
+    st = with_tip(base_state, (0.0, 0.0, 0.05))
+    near = lambda d: st.replace(arm_clearance=torch.tensor([d], dtype=torch.float64))
+    assert success.arms_clear(near(0.03), 0.02)[0] and success.arms_clear(near(0.02), 0.02)[0]
+    assert not success.arms_clear(near(0.005), 0.02)[0] and not success.arms_clear(near(-0.001), 0.02)[0]
+
+
+def test_segment_distance_matches_dense_sampling():
+    gen = torch.Generator().manual_seed(0)
+    p0, p1, q0, q1 = torch.randn(4, 200, 3, generator=gen, dtype=torch.float64).unbind(0)
+    q1[:20] = q0[:20] + 0.7 * (p1[:20] - p0[:20])  # parallel pairs
+    s = torch.linspace(0, 1, 401, dtype=torch.float64)
+    a = p0[:, None] + s[None, :, None] * (p1 - p0)[:, None]  # (200, 401, 3)
+    b = q0[:, None] + s[None, :, None] * (q1 - q0)[:, None]
+    dense = torch.cdist(a, b).flatten(1).min(1).values
+    exact = segment_distance(p0, p1, q0, q1)
+    assert (exact <= dense + 1e-12).all()  # never above any sampled pair
+    assert (dense - exact).max() < 5e-3  # and as close as the sampling resolves
+
+
+def test_arm_clearance_is_mujocos_distance_between_the_wrist_capsules():
+    """Random arm poses (many overlapping or near): the state's clearance equals the least
+    mj_geomDistance between the two arms' clearance capsules."""
+    env = mixline.make_env("coffee/insert", num_envs=32, seed=0, joint_noise=0.0)
+    env.reset()
+    m, rng = env.backend.model, np.random.default_rng(0)
+    caps = [[m.geom(e0[: -len("_end0")]).id for e0, _, _ in franka.clearance_capsules(a)] for a in scene.ARMS]
+    qpos = env.backend.qpos.clone()
+    q_adr = env.task.q_adr
+    lo, hi = env.task.q_low.cpu().numpy(), env.task.q_high.cpu().numpy()
+    for i in range(32):
+        # arm joints near home, the wrists swung toward each other by a random amount
+        qpos[i, q_adr] = torch.as_tensor(np.clip(env.task.home_q.cpu().numpy() + rng.normal(0, 1.2, 18), lo, hi))
+    env.backend.qpos.copy_(qpos)
+    ref, ft = [], np.zeros(6)
+    for i in range(32):
+        d = env.backend.world_data(i)
+        d.qpos[:] = qpos[i].cpu().numpy()
+        mujoco.mj_forward(m, d)
+        env.backend.site_xpos[i] = torch.as_tensor(d.site_xpos)
+        ref.append(min(mujoco.mj_geomDistance(m, d, a, b, 2.0, ft) for a in caps[0] for b in caps[1]))
+    ours = env.task.state().arm_clearance.cpu().numpy()
+    env.close()
+    np.testing.assert_allclose(ours, ref, atol=1e-6)
+    assert min(ref) < 0.02 and max(ref) > 0.1  # the poses include arms touching and arms apart
 
 
 def sweep(base_state, angles, inside=True):

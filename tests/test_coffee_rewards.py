@@ -371,6 +371,13 @@ def test_full_task_stage_offsets_order_the_stages(st, cfg):
         assert increasing(totals), totals
 
 
+def test_arm_clearance_penalty_ramps_from_the_margin_to_contact(st, cfg):
+    at = lambda d: f(R.arm_clearance(st.replace(arm_clearance=torch.tensor([d], dtype=torch.float64)), cfg))
+    m = cfg.clearance_margin
+    assert at(m) == 0 and at(2 * m) == 0
+    assert at(m / 2) == pytest.approx(0.5) and at(0.0) == 1 and at(-0.01) == 1
+
+
 def test_term_values_stay_in_their_declared_ranges(st, cfg):
     gen = torch.Generator().manual_seed(0)
     for _ in range(20):

@@ -73,6 +73,27 @@ LINK_CAPSULES = (
 )
 
 
+HAND_CAPSULE = ((0, -0.085, 0.03), (0, 0.085, 0.03), 0.032)  # in the hand frame
+# Links whose capsules, with the hand's, bound the arm's clearance to another arm (the parts two arms
+# reaching to one spot meet with): each such capsule has a site at either end.
+CLEARANCE_LINKS = (4, 5, 6, 7)
+
+
+def clearance_capsules(prefix: str) -> list[tuple[str, str, float]]:
+    """(site at one end, site at the other, radius) of each clearance capsule of arm `prefix`."""
+    caps = [(f"{prefix}link{n}_c{k}", r) for n in CLEARANCE_LINKS for k, (_, _, r) in enumerate(LINK_CAPSULES[n - 1])]
+    caps.append((f"{prefix}hand_c", HAND_CAPSULE[2]))
+    return [(f"{name}_end0", f"{name}_end1", r) for name, r in caps]
+
+
+def _capsule_xml(name: str, p0, p1, r, extra: str, sites: bool) -> str:
+    out = f'<geom name="{name}" type="capsule" fromto="{_fmt(p0)} {_fmt(p1)}" size="{r}" {extra}/>'
+    if sites:
+        out += "".join(f'\n<site name="{name}_end{j}" pos="{_fmt(p)}" size="0.004" group="4"/>'
+                       for j, p in enumerate((p0, p1)))
+    return out
+
+
 def _fmt(v) -> str:
     return " ".join(f"{float(x):.6g}" for x in v)
 
@@ -111,15 +132,15 @@ def panda_body_xml(prefix: str, pos, quat, material: str = "panda_white", timest
                    f'damping="0.1" {_limit_xml(timestep, ARM_LIMIT_MARGIN)}/>')
         caps = LINK_CAPSULES[i]
         for k, (p0, p1, r) in enumerate(caps):
-            out.append(f'<geom name="{prefix}link{n}_c{k}" type="capsule" fromto="{_fmt(p0)} {_fmt(p1)}" '
-                       f'size="{r}" mass="{LINK_MASS[i] / len(caps):.4f}" material="{material}"/>')
+            out.append(_capsule_xml(f"{prefix}link{n}_c{k}", p0, p1, r,
+                                    f'mass="{LINK_MASS[i] / len(caps):.4f}" material="{material}"',
+                                    n in CLEARANCE_LINKS))
         closing.append("</body>")
     # Hand on the flange, then two prismatic fingers sliding along the hand's +y / -y.
     hq = (math.cos(HAND_YAW / 2), 0.0, 0.0, math.sin(HAND_YAW / 2))
     out.append(f'<site name="{prefix}flange" pos="0 0 {FLANGE_D}" size="0.005" group="4"/>')
     out.append(f'<body name="{prefix}hand" pos="0 0 {FLANGE_D}" quat="{_fmt(hq)}" gravcomp="1">')
-    out.append(f'<geom name="{prefix}hand_c" type="capsule" fromto="0 -0.085 0.03 0 0.085 0.03" size="0.032" '
-               f'mass="{HAND_MASS}" material="{material}"/>')
+    out.append(_capsule_xml(f"{prefix}hand_c", *HAND_CAPSULE, f'mass="{HAND_MASS}" material="{material}"', True))
     out.append(f'<site name="{prefix}grip" pos="0 0 {TCP_OFFSET}" size="0.006" rgba="1 0.3 0.3 1" group="4"/>')
     for side, sign in (("left", 1), ("right", -1)):
         out.append(f'<body name="{prefix}finger_{side}" pos="0 0 {FINGER_ORIGIN}" gravcomp="1">')

@@ -63,6 +63,10 @@ class CoffeeConfig(RewardWeights):
     # Stage 2: tip at least this far below the rim, inside the cup, cup tilted less than upright_deg.
     insert_depth: float = 0.01
     upright_deg: float = 20.0
+    # ... and the arms this far apart (m, surface to surface of their wrist capsules): stir starts
+    # from insert's success states, and from arms a few mm apart (recipe seed 2's insert policy) any
+    # exploring stir pressed them together (docs/notebook/2026-12-18.md).
+    insert_clearance: float = 0.02
     # Stage 3: turns swept by the tip about the cup axis, with spoon-cup contact force below this (N).
     stir_turns: float = 1.0
     stir_max_force: float = 5.0
@@ -86,6 +90,7 @@ class CoffeeConfig(RewardWeights):
     grasp_pose_lever: float = 0.05  # m per rad: how much an angle error counts against the distance
     insert_approach_scale: float = 0.3  # m: tanh length scale of insert_approach
     insert_entry_height: float = 0.03  # m above the rim, on the cup axis: where insert_approach aims the tip
+    clearance_margin: float = 0.04  # m: arm_clearance penalises arms closer than this, linearly
 
     def validate(self) -> None:
         require(not (self.terminate_on_success and self.truncate_on_success),
@@ -116,6 +121,8 @@ class CoffeeConfig(RewardWeights):
         require(self.grasp_pose_scale > 0, f"config key 'grasp_pose_scale' must be > 0, got {self.grasp_pose_scale}")
         require(self.reach_lever >= 0, f"config key 'reach_lever' must be >= 0, got {self.reach_lever}")
         require(self.grasp_pose_lever >= 0, f"config key 'grasp_pose_lever' must be >= 0, got {self.grasp_pose_lever}")
+        require(self.insert_clearance >= 0, f"config key 'insert_clearance' must be >= 0, got {self.insert_clearance}")
+        require(self.clearance_margin > 0, f"config key 'clearance_margin' must be > 0, got {self.clearance_margin}")
         require(self.stir_max_force > 0, f"config key 'stir_max_force' must be > 0, got {self.stir_max_force}")
         for key in self.__dataclass_fields__:
             if key.startswith("w_"):

@@ -18,6 +18,7 @@ from mixline.tasks.coffee.rewards import (
     FORCE_EXCESS_CLIP,
     STIR_SPEED_CLIP,
     action,
+    arm_clearance,
     around_term,
     collision,
     cup_still,
@@ -59,6 +60,9 @@ HELD = RewTerm("held", held, 1.0, (0, 2))
 INSERT_DEPTH = RewTerm("insert_depth", insert_depth, 4.0, (0, 1),
                        ("insert_entry_height", "insert_target_depth", "upright_deg"))
 CUP_UPRIGHT = RewTerm("cup_upright", cup_upright, 1.0, (0, 1))
+# Stages 2 and 3 bring the arms' wrists together over the cup: insert's success needs them
+# insert_clearance apart, and this slope leads there before the collision term's 50 N.
+ARM_CLEARANCE = RewTerm("arm_clearance", arm_clearance, -2.0, (0, 1), ("clearance_margin",))
 
 STAGE_TERMS: tuple[tuple[RewTerm, ...], ...] = (
     (  # stage 1, grasp_lift (the reference's weights, lift re-scaled; reach added)
@@ -78,6 +82,7 @@ STAGE_TERMS: tuple[tuple[RewTerm, ...], ...] = (
         RewTerm("insert_align", insert_align, 1.0, (0, 1)),
         INSERT_DEPTH,
         CUP_UPRIGHT,
+        ARM_CLEARANCE,
     ),
     (  # stage 3, stir. insert_depth again: stir_inside alone is a step with no slope back, and PPO
         # pulled the spoon out of the cup within the first 100 iterations (notebook 2026-12-17)
@@ -90,6 +95,7 @@ STAGE_TERMS: tuple[tuple[RewTerm, ...], ...] = (
         RewTerm("stir_force", stir_force, -1.0, (0, FORCE_EXCESS_CLIP), ("stir_max_force",)),
         RewTerm("cup_still", cup_still, -5.0, (0, CUP_SPEED_CLIP)),
         CUP_UPRIGHT,
+        ARM_CLEARANCE,
     ),
 )
 COMMON_TERMS: tuple[RewTerm, ...] = (  # every stage

@@ -309,6 +309,12 @@ def collision(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     return own + 0.5 * (st.arm_arm_force > cfg.collision_force)[:, None]
 
 
+def arm_clearance(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
+    """1 - clearance / clearance_margin in [0, 1]: 0 with the arms' wrists clearance_margin or more
+    apart, 1 touching. A slope before the contact the collision term counts (at 50 N)."""
+    return (1.0 - st.arm_clearance / cfg.clearance_margin).clamp(0, 1)
+
+
 def fall(st: CoffeeState, cfg, ctx=None) -> torch.Tensor:
     """An object lost: the task's failure flags in ctx["fall"], else an object fall_margin below rest."""
     f = ctx.get("fall") if ctx else None

@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import torch
 
-from mixline.sim import scene
+from mixline.sim import franka, scene
 
 ARM_PREFIX = scene.ARMS
 OBJECTS = ("spoon", "cup")
@@ -56,7 +56,8 @@ class CoffeeState:
     grip_distance (N, 2) TCP to grasp site;
     obj_height (N, 2) above the rest height; spoon_tip, cup_rim (N, 3); finger_contact (N, 2, 2)
     bool and finger_force (N, 2, 2) newtons per [arm][left, right] finger with its own object;
-    arm_table_force, arm_other_object_force (N, 2); arm_arm_force, spoon_cup_force (N,).
+    arm_table_force, arm_other_object_force (N, 2); arm_arm_force, spoon_cup_force (N,);
+    arm_clearance (N,) metres between the arms' wrist capsules (negative: interpenetrating).
     """
 
     def __init__(self, reader: StateReader, actions: torch.Tensor, buffers: StateBuffers | None = None):
@@ -99,6 +100,16 @@ class CoffeeState:
     spoon_cup_force = cached_property(lambda s: s._force[:, 9])
 
     @cached_property
+    def arm_clearance(self) -> torch.Tensor:
+        """(N,) least surface distance between a clearance capsule of one arm (links 4-7, hand) and
+        one of the other: how far the arms are from touching."""
+        ends = self.buffers.site_xpos[:, self._r.clearance_sites]  # (N, 2 arms, K, 2 ends, 3)
+        a, b = ends[:, 0, :, None], ends[:, 1, None, :]  # (N, K, 1, 2, 3) against (N, 1, K, 2, 3)
+        gap = segment_distance(a[..., 0, :], a[..., 1, :], b[..., 0, :], b[..., 1, :])
+        radii = self._r.clearance_radii.to(gap.dtype)
+        return (gap - radii[0][:, None] - radii[1][None, :]).flatten(1).min(1).values
+
+    @cached_property
     def held(self) -> torch.Tensor:
         """(N, 2) bool: each object touched by both fingers of its own gripper."""
         return self.finger_contact.all(2)
@@ -125,6 +136,22 @@ class CoffeeState:
         return new
 
 
+def segment_distance(p0: torch.Tensor, p1: torch.Tensor, q0: torch.Tensor, q1: torch.Tensor) -> torch.Tensor:
+    """Distance between segments p0-p1 and q0-q1 (batched over leading dimensions, last = xyz; no
+    segment of zero length): the closest points' parameters s, t in [0, 1] in closed form, the
+    parallel case (denominator 0) taking s = 0."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e = (d1 * d1).sum(-1), (d2 * d2).sum(-1)
+    b, c, f = (d1 * d2).sum(-1), (d1 * r).sum(-1), (d2 * r).sum(-1)
+    denom = a * e - b * b
+    s = torch.where(denom > 1e-12 * a * e, ((b * f - c * e) / denom.clamp(min=1e-30)).clamp(0, 1), 0.0)
+    t = (b * s + f) / e
+    # t outside [0, 1]: clamp it and recompute s for it
+    s = torch.where(t < 0, (-c / a).clamp(0, 1), torch.where(t > 1, ((b - c) / a).clamp(0, 1), s))
+    t = t.clamp(0, 1)
+    return torch.linalg.vector_norm(p0 + d1 * s[..., None] - q0 - d2 * t[..., None], dim=-1)
+
+
 class StateReader:
     """Resolves the indices once, then reads a `CoffeeState` from a backend every step."""
 
@@ -140,6 +167,9 @@ class StateReader:
         # site rows of CoffeeState._site_pos: grip (2), pads (2 x 2), grasp (2), spoon tip, cup rim
         self.site_ids = t(grip + pads + grasp + [s["spoon_tip"], s["cup_rim"]])
         self.frame_ids = t(grip + grasp)  # CoffeeState._frame: grip (2), grasp (2)
+        caps = [franka.clearance_capsules(a) for a in ARM_PREFIX]  # per arm: (end site, end site, radius)
+        self.clearance_sites = t([[[s[e0], s[e1]] for e0, e1, _ in arm] for arm in caps])  # (2, K, 2)
+        self.clearance_radii = t([[r for _, _, r in arm] for arm in caps])  # (2, K)
         # qpos columns of CoffeeState._qpos: the arms' joints, then both free joints (2 x 7)
         obj_qpos = torch.stack([idx.spoon_qpos, idx.cup_qpos]).to(dev)
         self.qpos_idx = torch.cat([q_adr, obj_qpos.reshape(-1)])

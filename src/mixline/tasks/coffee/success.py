@@ -4,8 +4,8 @@ progress tracker that turns instantaneous conditions into stage success.
 - grasp_lift: each object touched by both fingers of its gripper and lifted `lift_height` above its
   rest height, for `success_hold_steps` consecutive steps.
 - insert: the spoon tip inside the cup (radially within the inner wall, between the bottom and
-  `insert_depth` below the rim) with both objects held and the cup upright (tilt < `upright_deg`),
-  for `success_hold_steps` consecutive steps.
+  `insert_depth` below the rim) with both objects held, the cup upright (tilt < `upright_deg`) and
+  the arms `insert_clearance` apart, for `success_hold_steps` consecutive steps.
 - stir: while inside the cup, held and upright, the tip's angle about the cup axis has swept
   `stir_turns` full turns (signed, so back-and-forth does not count); spoon-cup contact above
   `stir_max_force` or leaving the cup resets the count.
@@ -48,6 +48,10 @@ def tip_inside_cup(s: CoffeeState, depth: float, wall_margin: float = 0.0) -> to
 
 def inserted(s: CoffeeState, depth: float, upright_deg: float) -> torch.Tensor:
     return tip_inside_cup(s, depth) & s.held.all(1) & cup_upright(s, upright_deg)
+
+
+def arms_clear(s: CoffeeState, clearance: float) -> torch.Tensor:
+    return s.arm_clearance >= clearance
 
 
 def tip_angle(s: CoffeeState) -> torch.Tensor:

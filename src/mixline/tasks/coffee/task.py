@@ -236,7 +236,9 @@ class CoffeeTask(Task):
             now = torch.where(stage == 0, extras["grasp_lift_now"], now)
         if need & {1, 2}:
             extras["insert_now"] = success.inserted(st, c.insert_depth, c.upright_deg) & ~failure
-            now = torch.where(stage == 1, extras["insert_now"], now)
+            if 1 in need:  # insert's success also needs the arms apart; stirring (below) does not
+                done_now = extras["insert_now"] & success.arms_clear(st, c.insert_clearance)
+                now = torch.where(stage == 1, done_now, now)
         held_long = prog.hold(now & (stage < 2), c.success_hold_steps)
         done = held_long
         # Reward context (before stage_reached advances: this step pays for the stage worked on).
