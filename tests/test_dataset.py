@@ -119,6 +119,18 @@ def test_stage_chain_hands_each_env_to_its_stage_policy():
     env.close()
 
 
+def test_version_mix_shares_the_envs_evenly_among_the_versions():
+    from mixline.data.collect import VersionMix
+    env = mixline.make_env("coffee/full", 6, seed=0, num_threads=1)
+    mix = VersionMix(env, [_Const(env, 0.1), _Const(env, 0.2), _Const(env, 0.3)], seed=5)
+    assert mix.assignment_counts() == [2, 2, 2]
+    assert torch.allclose(mix.act()[:, 0], torch.tensor([0.1, 0.2, 0.3])[mix.version])
+    again, other = (VersionMix(env, mix.actors, seed=k).version for k in (5, 6))
+    assert torch.equal(again, mix.version) and not torch.equal(other, mix.version)  # seeded order
+    assert VersionMix(env, [_Const(env, 0.4)], seed=0).act()[:, 0].eq(0.4).all()
+    env.close()
+
+
 def test_collect_command_writes_a_minari_dataset(tmp_path, capsys):
     import json
 
@@ -146,7 +158,8 @@ def test_collect_chains_trained_policies_mixed_with_the_expert(tmp_path, capsys)
     from mixline.cli import main
     run = tmp_path / "pol"
     assert main(["train", "--preset", "smoke", "--run-dir", str(run), "--quiet", "--set", "run.num_envs=2",
-                 "--set", "run.max_iterations=1", "--set", "ppo.horizon=4"]) == 0
+                 "--set", "run.max_iterations=1", "--set", "ppo.horizon=4",
+                 "--set", "run.eval_every=1", "--set", "run.eval_episodes=2"]) == 0
     capsys.readouterr()
     pols = [x for s in ("grasp_lift", "insert", "stir") for x in ("--policy", f"{s}={run}")]
     out = tmp_path / "mixed"
@@ -159,6 +172,16 @@ def test_collect_chains_trained_policies_mixed_with_the_expert(tmp_path, capsys)
     meta = dataset_meta(open_dataset(out))
     assert meta["sources"] == ["policy:grasp_lift", "policy:insert", "policy:stir", "expert"]
     assert meta["env_config"]["gripper"] == "auto"  # the policies' training config
+    # two versions of the stir policy (the run folder and its held-out snapshot): half the envs each
+    snap = sorted((run / "checkpoints" / "heldout").glob("iter_*.pt"))
+    two = [*pols[:-1], f"stir={run},{snap[-1]}"]
+    assert main(["collect", "--source", "policies", *two, "--episodes", "2", "--num-envs", "2",
+                 "--out", str(tmp_path / "two"), "--set", "env.episode_length=10", "--threads", "1",
+                 "--json", "--quiet"]) == 0
+    capsys.readouterr()
+    meta = dataset_meta(open_dataset(tmp_path / "two"))["meta"]
+    assert meta["policies"]["stir"] == [str(run), str(snap[-1])] and meta["policy_versions"]["stir"] == [1, 1]
+    assert main(["collect", "--source", "policies", *pols[:-1], "stir=", "--out", str(tmp_path / "bad")]) == 2
 
 
 def test_shipped_stage_policies_chained_solve_the_full_task(tmp_path):

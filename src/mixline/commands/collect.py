@@ -21,7 +21,9 @@ def add_parser(subparsers) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--source", choices=("expert", "policies", "mixed"), default="expert")
     p.add_argument("--policy", dest="policies", action="append", default=[], metavar="STAGE=CHECKPOINT",
-                   help="stage policy (grasp_lift, insert, stir), each a checkpoint file or run folder")
+                   help="stage policy (grasp_lift, insert, stir), each a checkpoint file or run folder; "
+                        "several, comma-separated (e.g. checkpoints of one training's history): each env "
+                        "acts with one of them, the envs shared out evenly in a seeded order")
     p.add_argument("--noise-scale", type=float, default=0.0,
                    help="policies/mixed: act with each stage policy's trained Gaussian noise times this factor "
                         "(0 = deterministic means; 1 = the policies' own sampling). Widens the states the dataset "
@@ -45,13 +47,13 @@ def add_parser(subparsers) -> None:
     p.set_defaults(run=run)
 
 
-def _policy_paths(items: list[str]) -> dict[str, str]:
+def _policy_paths(items: list[str]) -> dict[str, list[str]]:
     out = {}
     for item in items:
-        stage, sep, path = item.partition("=")
-        if not sep or not stage:
-            raise ConfigError(f"--policy takes STAGE=CHECKPOINT, got {item!r}")
-        out[stage] = path
+        stage, sep, paths = item.partition("=")
+        if not sep or not stage or not all(paths.split(",")):
+            raise ConfigError(f"--policy takes STAGE=CHECKPOINT[,CHECKPOINT...], got {item!r}")
+        out[stage] = paths.split(",")
     return out
 
 

@@ -14,6 +14,11 @@ STAGES = ("grasp_lift", "insert", "stir")
 SOURCE_IDS = {"expert": 0, "grasp_lift": 1, "insert": 2, "stir": 3}  # per-step `source` values
 
 
+def pick(actions: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """(K, N, A) actions of K actors, (N,) actor per env -> (N, A)."""
+    return actions.gather(0, index.view(1, -1, 1).expand(1, -1, actions.shape[-1]))[0]
+
+
 class StageChain:
     """Actors per stage; each env's action comes from the actor of the stage it works on (the
     task's stage progress: 0 grasp_lift, 1 insert, 2 stir, and stir after the end).
@@ -46,11 +51,33 @@ class StageChain:
 
     def act(self) -> torch.Tensor:
         stage = self.acting_stage()
-        actions = torch.stack([a.act() for a in self.actors])  # (3, N, A): stateless policies
-        return actions.gather(0, stage.view(1, -1, 1).expand(1, -1, actions.shape[-1]))[0]
+        return pick(torch.stack([a.act() for a in self.actors]), stage)  # stateless policies: all act
 
     def source(self) -> torch.Tensor:
         return self._acting + SOURCE_IDS["grasp_lift"]
+
+
+class VersionMix:
+    """Several actors of one stage (versions of its policy); env i acts with version `version[i]`,
+    the envs shared out evenly among the versions in an order drawn from `seed` (each stage draws
+    its own, so the versions of successive stages combine freely). One version: that actor."""
+
+    def __init__(self, env, actors: list, seed: int):
+        if not actors:
+            raise ValueError("VersionMix needs at least one actor")
+        self.actors = actors
+        gen = torch.Generator().manual_seed(seed)
+        even = torch.arange(env.num_envs) % len(actors)
+        self.version = even[torch.randperm(env.num_envs, generator=gen)].to(env.device)
+
+    def act(self) -> torch.Tensor:
+        if len(self.actors) == 1:
+            return self.actors[0].act()
+        return pick(torch.stack([a.act() for a in self.actors]), self.version)
+
+    def assignment_counts(self) -> list[int]:
+        """Envs per version."""
+        return torch.bincount(self.version.cpu(), minlength=len(self.actors)).tolist()
 
 
 class Mixed:

@@ -38,6 +38,10 @@ class RunConfig:
     eval_bank: str = ""  # insert/stir: held-out start states (a bank training does not use)
     eval_target: float = 0.0  # stop once the held-out success reaches this ...
     eval_consecutive: int = 2  # ... this many evaluations in a row (0 target: never)
+    # each evaluation also writes the evaluated policy as checkpoints/heldout/iter_<N>.pt (slim,
+    # ~0.7 MB; its success is eval/success at iteration N of history.jsonl): the training history
+    # that datasets of mixed quality are collected from (`mixline collect --policy STAGE=A,B`)
+    keep_heldout_policies: bool = True
     # "cpu" (MuJoCo C on threads), "cuda[:K]" (MuJoCo Warp; under torchrun "cuda" = each rank's
     # local GPU) or "warp-cpu" (MuJoCo Warp on its CPU device, for checks)
     device: str = "cpu"

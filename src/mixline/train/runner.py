@@ -284,6 +284,9 @@ class OnPolicyRunner:
         spent = time.perf_counter() - t0
         self.elapsed_s += spent  # wall-clock budgets include the evaluations
         record.update({"eval/success": success, "eval/streak": self.eval_streak, "eval/s": spent})
+        if r.keep_heldout_policies and distributed.is_main():
+            checkpoint.save_policy(self.run_dir / "checkpoints" / "heldout" / f"iter_{self.iteration:06d}.pt",
+                                   self.state_dict())
         if success > self.best["success"]:
             self.best = {"success": success, "iteration": self.iteration, "env_steps": self.env_steps}
             self.save("best")

@@ -3,9 +3,11 @@
 
 Sources: the scripted expert; the stage policies chained (stage k+1's policy takes over at stage k's
 success, or `switch_delay` steps later); or mixed (the first share of the envs driven by the expert,
-the rest by the policies). With policies, the env config is the grasp_lift policy's training config
-(plus overrides). Success ends an episode as a truncation: the dataset's episodes stop where the
-task is done, and the success step is a time-out (bootstrapped), not a terminal.
+the rest by the policies). A stage may have several policy versions (checkpoints of one training's
+history, robomimic's "machine-generated" data): each env acts with one of them. With policies, the
+env config is the grasp_lift policy's training config (plus overrides). Success ends an episode as
+a truncation: the dataset's episodes stop where the task is done, and the success step is a time-out
+(bootstrapped), not a terminal.
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ STAGE_ONLY_KEYS = ("stage", "episode_length", "state_bank", "state_bank_fraction
 @dataclass(frozen=True)
 class CollectSpec:
     source: str = "expert"  # expert | policies | mixed
-    policies: dict = field(default_factory=dict)  # stage -> checkpoint file or run folder
+    policies: dict = field(default_factory=dict)  # stage -> checkpoint file or run folder, or a list of them
     noise_scale: float = 0.0  # act with each policy's trained Gaussian noise times this (0: the means)
     switch_delay: int = 0
     expert_fraction: float = 0.5  # mixed: share of envs driven by the expert
@@ -63,6 +65,11 @@ class CollectResult:
         return {**d.pop("extra"), **d}
 
 
+def versions(paths) -> list[str]:
+    """A stage's policy versions: one path or a list of them."""
+    return [paths] if isinstance(paths, (str, Path)) else list(paths)
+
+
 def check_collect_spec(spec: CollectSpec) -> None:
     check_episode_spec(spec.episodes, spec.num_envs, None)
     if spec.source not in ("expert", "policies", "mixed"):
@@ -84,6 +91,8 @@ def check_collect_spec(spec: CollectSpec) -> None:
                           f"{sorted(set(STAGES) - set(spec.policies))}")
     if not needed and spec.policies:
         raise ConfigError("--policy is for --source policies or mixed")
+    if any(not versions(v) for v in spec.policies.values()):
+        raise ConfigError("--policy needs at least one checkpoint per stage")
 
 
 def collect_dataset(spec: CollectSpec) -> CollectResult:
@@ -91,23 +100,23 @@ def collect_dataset(spec: CollectSpec) -> CollectResult:
     import torch
 
     from mixline.control.expert import CoffeeExpert
-    from mixline.data.collect import ExpertSource, Mixed, StageChain, collect
+    from mixline.data.collect import ExpertSource, Mixed, StageChain, VersionMix, collect
     from mixline.data.dataset import write_dataset
     from mixline.envs.registry import make_env
     from mixline.train.actor import LoadedPolicy
 
     t_start = time.perf_counter()
     torch.set_num_threads(1)
-    loaded = {stage: LoadedPolicy(path) for stage, path in spec.policies.items()}
+    loaded = {stage: [LoadedPolicy(p) for p in versions(paths)] for stage, paths in spec.policies.items()}
     env_kw = {"truncate_on_success": True}
     if loaded:
-        env_kw.update({k: v for k, v in loaded["grasp_lift"].env.items() if k not in STAGE_ONLY_KEYS})
+        env_kw.update({k: v for k, v in loaded["grasp_lift"][0].env.items() if k not in STAGE_ONLY_KEYS})
     env_kw.update(spec.env)
     env = make_env("coffee/full", num_envs=spec.num_envs, seed=spec.seed, num_threads=spec.threads, **env_kw)
     try:
         gen = torch.Generator(device=env.device).manual_seed(spec.seed + 104729)
-        actors = [loaded[stage].actor(env, noise_scale=spec.noise_scale, generator=gen) for stage in STAGES] \
-            if loaded else []
+        actors = [VersionMix(env, [lp.actor(env, noise_scale=spec.noise_scale, generator=gen) for lp in loaded[stage]],
+                             spec.seed + 31 * k) for k, stage in enumerate(STAGES)] if loaded else []
         if spec.source == "expert":
             actor = ExpertSource(CoffeeExpert(env))
         elif spec.source == "policies":
@@ -126,7 +135,9 @@ def collect_dataset(spec: CollectSpec) -> CollectResult:
         out = Path(spec.out) if spec.out else Path("runs/datasets") / dataset_id
         env_config = {**env_kw, "episode_length": env.episode_length}
         meta = {"command": spec.command, "source": spec.source, "seed": spec.seed, "num_envs": spec.num_envs,
-                "policies": dict(spec.policies), "noise_scale": spec.noise_scale, "switch_delay": spec.switch_delay,
+                "policies": {s: versions(v) for s, v in spec.policies.items()},
+                "policy_versions": {s: a.assignment_counts() for s, a in zip(STAGES, actors)},
+                "noise_scale": spec.noise_scale, "switch_delay": spec.switch_delay,
                 "expert_fraction": spec.expert_fraction if spec.source == "mixed" else None, "summary": summary,
                 "source_ids": {"expert": 0, "grasp_lift": 1, "insert": 2, "stir": 3}}
         write_dataset(out, dataset_id, episodes, "coffee/full", env_config, env.obs_dim, env.action_dim, sources,
