@@ -251,3 +251,24 @@ def test_eval_rows_only_where_every_run_of_the_task_was_evaluated(tmp_path):
     assert "| coffee/insert | eval success | ppo_cql − ppo | 0.5 | t = 2.83, 2.0 d.o.f." in md
     (runs["ppo"][1] / "eval.json").unlink()
     assert "eval success" not in table({"coffee/insert": runs}, {})
+
+
+def test_heldout_reach_and_phase_history_from_a_runs_history(tmp_path):
+    import json
+
+    from mixline.report.ablation import first_reaching, heldout_curve, phase_history, plot
+    rows = [{"iteration": i, "env_steps": 1000 * i, "elapsed_s": 2.0 * i,
+             "wait/phase_name": "spoon_grasp" if i < 3 else ("cup_grasp" if i < 5 else "lift")} for i in range(1, 9)]
+    for i, s in ((2, 0.1), (4, 0.85), (6, 0.92), (8, 0.97)):
+        rows[i - 1]["eval/success"] = s
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / "history.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    x, y = heldout_curve(d)
+    assert x.tolist() == [2000, 4000, 6000, 8000] and y.tolist() == [0.1, 0.85, 0.92, 0.97]
+    assert first_reaching(d, 0.9) == {"iteration": 6, "env_steps": 6000, "wall_s": 12.0}
+    assert first_reaching(d, 0.99) is None
+    assert [p["phase"] for p in phase_history(d)] == ["spoon_grasp", "cup_grasp", "lift"]
+    assert [p["iteration"] for p in phase_history(d)] == [1, 3, 5]
+    png = plot({"coffee/grasp_lift": {"lock": [d]}}, tmp_path / "a.png")
+    assert png.stat().st_size > 0

@@ -63,6 +63,33 @@ def metrics_of(task: str, evaluated: bool = False) -> list[tuple[str, str]]:
     return [("rollout/success_rolling", "success"), *arms, ("rollout/return", "return"), *ev]
 
 
+HELDOUT = "eval/success"  # history key of the periodic held-out evaluation (run.eval_every)
+
+
+def heldout_curve(run_dir) -> tuple[np.ndarray, np.ndarray]:
+    """(env steps, held-out success) of a run's periodic held-out evaluations."""
+    return series(run_dir, HELDOUT)
+
+
+def first_reaching(run_dir, target: float) -> dict | None:
+    """The first held-out evaluation at or above `target`: its iteration, env steps and the run's
+    wall-clock then (s, evaluations and warm start included); None if none reached it."""
+    for r in read_history(run_dir):
+        if r.get(HELDOUT, -1.0) >= target:
+            return {"iteration": r["iteration"], "env_steps": r["env_steps"], "wall_s": round(r["elapsed_s"], 1)}
+    return None
+
+
+def phase_history(run_dir) -> list[dict]:
+    """Wait-training phases in the order they ran: name, first iteration and env steps."""
+    out: list[dict] = []
+    for r in read_history(run_dir):
+        name = r.get("wait/phase_name")
+        if name is not None and (not out or out[-1]["phase"] != name):
+            out.append({"phase": name, "iteration": r["iteration"], "env_steps": r["env_steps"]})
+    return out
+
+
 def _evaluated(algos: dict) -> bool:
     """Eval rows for a task only where every run of it has its eval.json."""
     return all((Path(d) / EVAL_FILE).is_file() for dirs in algos.values() for d in dirs)
@@ -75,23 +102,28 @@ def plot(runs: dict, out) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     panels = [(task, algos, key, label) for task, algos in runs.items() for key, label in metrics_of(task)]
+    panels += [(task, algos, HELDOUT, "held-out success") for task, algos in runs.items()
+               if all(len(heldout_curve(d)[0]) for dirs in algos.values() for d in dirs)]
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.8), squeeze=False)
     for ax, (task, algos, key, label) in zip(axes[0], panels):
         for k, (algo, dirs) in enumerate(algos.items()):
-            # each seed's curve smoothed over 20 iterations (rolling success is smooth already)
-            curves = [(x, y if key.endswith("rolling") else np.array(smooth(list(y))))
-                      for x, y in (series(d, key) for d in dirs)]
+            # each seed's curve smoothed over 20 iterations (rolling success is smooth already; the
+            # held-out evaluations are few, and a run that stopped at its target keeps its last value)
+            raw = key.endswith("rolling") or key == HELDOUT
+            curves = [(x, y if raw else np.array(smooth(list(y)))) for x, y in (series(d, key) for d in dirs)]
             curves = [c for c in curves if len(c[0])]
             if not curves:
                 continue
-            grid = np.linspace(0, min(c[0][-1] for c in curves), 100)
+            end = max if key == HELDOUT else min
+            grid = np.linspace(0, end(c[0][-1] for c in curves), 100)
             ys = np.stack([np.interp(grid, x, y) for x, y in curves])
             m = ys.mean(0)
             ax.plot(grid, m, color=f"C{k}", label=f"{algo} ({len(curves)} seeds)")
             if len(curves) > 1:
                 half = T95.get(len(curves) - 1, 1.96) * ys.std(0, ddof=1) / math.sqrt(len(curves))
                 ax.fill_between(grid, m - half, m + half, color=f"C{k}", alpha=0.2)
-        ax.set(title=task, xlabel="env steps", ylabel=label + ("" if key.endswith("rolling") else " (20-it. mean)"))
+        smoothed = not (key.endswith("rolling") or key == HELDOUT)
+        ax.set(title=task, xlabel="env steps", ylabel=label + (" (20-it. mean)" if smoothed else ""))
         ax.legend(fontsize=8)
     fig.tight_layout()
     return save_figure(fig, out)
