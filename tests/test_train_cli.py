@@ -193,3 +193,14 @@ def test_torchrun_two_cpu_ranks_keep_identical_models(tmp_path):
     assert s["env_steps"] == 3 * 4 * 2 * 2  # iterations x horizon x envs x ranks
     hist = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
     assert [h["iteration"] for h in hist] == [1, 2, 3]  # one writer
+
+
+@pytest.mark.parametrize("command,module,fn", [("train", "mixline.workflows.training", "train"),
+                                               ("offline", "mixline.workflows.offline", "learn_offline")])
+def test_a_rank_other_than_0_exits_130_when_the_run_was_interrupted(command, module, fn, monkeypatch, capsys):
+    """Under torchrun ranks other than 0 get only the stop reason; each exits as rank 0 does."""
+    import importlib
+    for reason, code in (("interrupted", 130), ("max_iterations", 0)):
+        monkeypatch.setattr(importlib.import_module(module), fn, lambda spec, r=reason: r)
+        assert main([command, "--quiet"] + (["--dataset", "x"] if command == "offline" else [])) == code
+    assert capsys.readouterr().out == ""  # nothing printed: rank 0 reports

@@ -34,6 +34,7 @@ def run(args) -> int:
     from mixline.workflows.offline import OfflineSpec, learn_offline
     result = learn_offline(OfflineSpec(dataset=args.dataset, algo=args.algo, preset=args.preset, sets=tuple(args.sets),
                                        run_dir=args.run_dir, resume=args.resume, quiet=args.quiet))
-    if result is not None:  # rank 0
-        print(json.dumps(result.to_dict(), indent=None if not args.json else 2))
-    return 130 if result is not None and result.stop == "interrupted" else 0
+    if isinstance(result, str):  # ranks other than 0: only the stop reason
+        return 130 if result == "interrupted" else 0
+    print(json.dumps(result.to_dict(), indent=None if not args.json else 2))
+    return 130 if result.stop == "interrupted" else 0

@@ -47,6 +47,7 @@ def run(args) -> int:
         task=args.task, preset=args.preset, sets=tuple(args.sets), run_dir=args.run_dir, resume=args.resume,
         algo=args.algo, bank_from=args.bank_from, bank_episodes=args.bank_episodes,
         bank_near_every=args.bank_near_every, init_from=args.init_from, quiet=args.quiet))
-    if result is not None:  # rank 0 (the others return None)
-        print(json.dumps(result.to_dict()))
-    return 130 if result is not None and result.stop == "interrupted" else 0
+    if isinstance(result, str):  # ranks other than 0: only the stop reason
+        return 130 if result == "interrupted" else 0
+    print(json.dumps(result.to_dict()))
+    return 130 if result.stop == "interrupted" else 0

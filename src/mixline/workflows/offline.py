@@ -76,8 +76,9 @@ def _config(spec: OfflineSpec):
     return cfg, run_dir, None
 
 
-def learn_offline(spec: OfflineSpec) -> OfflineResult | None:
-    """Learn as `spec` says. Under torchrun every rank calls this; ranks other than 0 return None."""
+def learn_offline(spec: OfflineSpec) -> OfflineResult | str:
+    """Learn as `spec` says. Under torchrun every rank calls this; ranks other than 0 get only the
+    stop reason (the same on every rank: "interrupted" when any was signalled)."""
     from mixline import distributed
     from mixline.train.export import export_onnx, export_torchscript
     from mixline.train.offline import OfflineRunner, save_offline_policy
@@ -102,7 +103,7 @@ def learn_offline(spec: OfflineSpec) -> OfflineResult | None:
 
     reason, in_sync = train_to_end(runner, bar, progress)
     if not distributed.is_main():
-        return None
+        return reason
     save_offline_policy(run_dir / "policy_checkpoint.pt", runner.state_dict())
     ts = export_torchscript(runner.algo.actor, run_dir / "policy.pt")
     onnx = export_onnx(runner.algo.actor, run_dir / "policy.onnx")

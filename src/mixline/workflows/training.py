@@ -147,8 +147,9 @@ def _config(spec: TrainSpec, log):
     return cfg, run_dir, None
 
 
-def train(spec: TrainSpec) -> TrainResult | None:
-    """Train as `spec` says. Under torchrun every rank calls this; ranks other than 0 return None."""
+def train(spec: TrainSpec) -> TrainResult | str:
+    """Train as `spec` says. Under torchrun every rank calls this; ranks other than 0 get only the
+    stop reason (the same on every rank: "interrupted" when any was signalled)."""
     import torch
 
     from mixline import distributed
@@ -188,7 +189,7 @@ def train(spec: TrainSpec) -> TrainResult | None:
 
     reason, in_sync = train_to_end(runner, bar, progress)
     if not distributed.is_main():
-        return None
+        return reason
     selected = runner.selected_state()  # the held-out best, when evaluations ran
     checkpoint.save_policy(run_dir / "policy_checkpoint.pt", selected)
     runner.model.load_state_dict(selected["model"])
