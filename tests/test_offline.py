@@ -11,7 +11,7 @@ import torch
 
 from mixline.algos.cql import CQL, CQLConfig, TanhGaussianActor
 from mixline.config import ConfigError
-from mixline.data.dataset import write_dataset
+from mixline.data.dataset import load_flat, write_dataset
 from mixline.data.recorder import Episode
 from mixline.train.offline import OfflineRunner, build_offline
 
@@ -27,16 +27,19 @@ def _in_tmp(tmp_path, monkeypatch):
     torch.set_num_threads(threads)
 
 
-def _dataset(path, episodes=8, length=25, seed=0):
-    """Point mass: obs (x, y, 1), expert action = clip(-x, -y) (toward the origin), reward -|pos|."""
+def _dataset(path, episodes=8, length=25, seed=0, failed_every=0):
+    """Point mass: obs (x, y, 1), expert action = clip(-x, -y) (toward the origin), reward -|pos|.
+    `failed_every` k > 0: every k-th episode acts the other way (away from the origin) and is
+    marked unsuccessful; the others successful."""
     rng = np.random.default_rng(seed)
     eps = []
     for k in range(episodes):
+        failed = failed_every > 0 and k % failed_every == 0
         pos = rng.uniform(-1, 1, 2)
         obs, act, rew = [], [], []
         for _ in range(length):
             obs.append([*pos, 1.0])
-            a = np.clip(-pos + 0.05 * rng.standard_normal(2), -1, 1)
+            a = np.clip((1 if failed else -1) * pos + 0.05 * rng.standard_normal(2), -1, 1)
             act.append(a)
             pos = pos + 0.2 * a
             rew.append(-np.linalg.norm(pos))
@@ -44,7 +47,7 @@ def _dataset(path, episodes=8, length=25, seed=0):
         L = length
         eps.append(Episode(np.array(obs, np.float32), np.array(act, np.float32), np.array(rew, np.float32),
                            np.zeros(L, bool), np.r_[np.zeros(L - 1, bool), True], np.zeros(L, np.int64),
-                           np.zeros(L, np.int64), False, k, seed))
+                           np.zeros(L, np.int64), failed_every > 0 and not failed, k, seed))
     return write_dataset(path, "test/point-v0", eps, "test/point", {}, 3, 2, ["scripted"])
 
 
@@ -365,6 +368,32 @@ def test_iql_mse_extraction_also_prefers_the_better_actions():
     better data."""
     iql, _ = _fit_bandit("iql", awr_loss="mse")
     assert float((iql - torch.tensor([0.5, 0.5])).norm()) < 0.25
+
+
+def test_filtered_bc_copies_the_successful_episodes_only(tmp_path, capsys):
+    """Half the episodes push away from the origin and fail: BC averages them toward 0, filtered BC
+    (`--algo filtered_bc`: BC on the successful episodes) keeps the successful behaviour."""
+    from mixline.cli import main
+    from mixline.train.offline import load_offline, successful_episodes
+    path = _dataset(tmp_path / "d", episodes=16, failed_every=2)
+    flat = load_flat(path)
+    kept = successful_episodes(flat, path)
+    assert len(kept["actions"]) == len(flat["actions"]) // 2 and kept["success"].all()
+    sets = ["--set", "run.updates=600", "--set", "run.log_every=200", "--set", "cql.hidden=[64,64]",
+            "--set", "cql.batch_size=64", "--set", "cql.actor_lr=5e-3", "--set", "cql.bc_steps=0"]
+    obs = torch.tensor([[0.5, -0.5, 1.0], [-0.3, 0.2, 1.0]])
+    actions = {}
+    for algo in ("bc", "filtered_bc"):
+        assert main(["offline", "--dataset", str(path), "--algo", algo, "--run-dir", algo, "--quiet", *sets]) == 0
+        assert json.loads(capsys.readouterr().out)["algo"] == algo
+        with torch.no_grad():
+            actions[algo] = torch.jit.load(f"{algo}/policy.pt")(obs)
+    assert load_offline("filtered_bc")["config"]["run"]["episodes"] == "successful"
+    assert torch.allclose(actions["filtered_bc"], -obs[:, :2], atol=0.15), actions
+    assert actions["bc"].abs().max() < 0.25  # the two behaviours averaged
+    none = _dataset(tmp_path / "n", episodes=2)  # no successful episode
+    with pytest.raises(ConfigError, match="no successful episode"):
+        successful_episodes(load_flat(none), none)
 
 
 def test_absorbing_success_makes_the_success_step_terminal_with_its_value():

@@ -7,8 +7,10 @@ from pathlib import Path
 
 from mixline.data.atomic import atomic_write_text
 from mixline.report.curves import plot_runs, read_history, save_figure
+from mixline.workflows.offline import IMITATION
 
-ALGO_NAMES = {"cql": "CQL", "cql_bc": "CQL+BC (CQL with a BC term)", "iql": "IQL", "bc": "BC"}
+ALGO_NAMES = {"cql": "CQL", "cql_bc": "CQL+BC (CQL with a BC term)", "iql": "IQL", "bc": "BC",
+              "filtered_bc": "filtered BC (BC on the successful episodes)"}
 OFFLINE_SERIES = (("loss/bellman", "Bellman loss"), ("cql/gap", "CQL gap"), ("cql/alpha_prime", "α′"),
                   ("loss/actor", "actor loss"))
 
@@ -74,8 +76,10 @@ def write_report(pipe) -> Path:
               "| | policy | success (95% CI) | stage success | mean length | mean return |",
               "|---|---|---|---|---|---|",
               *[_row(f"(a{k + 1})", f"{ALGO_NAMES.get(a, a)} on the collected dataset", res.get(f"7_eval_{a}"))
-                for k, a in enumerate(x for x in r.offline_algos if x != "bc")],
+                for k, a in enumerate(x for x in r.offline_algos if x not in IMITATION)],
               _row("(b)", "BC on the same data", res.get("7_eval_bc")),
+              *([_row("(b2)", "filtered BC (BC on the successful episodes)", res.get("7_eval_filtered_bc"))]
+                if "filtered_bc" in r.offline_algos else []),
               _row("(c)", "stage policies chained, oracle switching", res.get("7_eval_chain")),
               _row("(d)", f"PPO on coffee/full from scratch ({res.get('6_train_ppo_full', {}).get('env_steps')} env "
                    f"steps; budget {res.get('6_train_ppo_full', {}).get('env_step_budget')})",

@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from mixline import distributed
@@ -43,11 +44,16 @@ class OfflineRunConfig:
     log_every: int = 100
     checkpoint_every: int = 1000
     max_minutes: float = 0.0  # wall-clock budget (0 = none)
+    # "successful": learn from the episodes that reached the task's success only (BC on them is
+    # filtered BC, `--algo filtered_bc`); "all": every episode
+    episodes: str = "all"
 
     def validate(self) -> None:
         for key in ("updates", "log_every", "checkpoint_every"):
             require(getattr(self, key) >= 1, f"config key 'run.{key}' must be >= 1, got {getattr(self, key)}")
         require(self.max_minutes >= 0, f"config key 'run.max_minutes' must be >= 0, got {self.max_minutes}")
+        require(self.episodes in ("all", "successful"),
+                f"config key 'run.episodes' must be all or successful, got {self.episodes!r}")
 
 
 @dataclass(frozen=True)
@@ -95,6 +101,8 @@ class OfflineRunner:
         self.cfg, self.run_dir, self.log = cfg, Path(run_dir), log or (lambda m: None)
         flat = load_flat(cfg.dataset)
         self.meta = dataset_meta(open_dataset(cfg.dataset))
+        if cfg.run.episodes == "successful":
+            flat = successful_episodes(flat, cfg.dataset)
         if cfg.cql.success == "absorbing":
             flat = absorbing_success(flat, self.meta, cfg.cql.gamma)
         self.data = {k: torch.as_tensor(flat[k]) for k in BATCH_KEYS}
@@ -197,6 +205,14 @@ class OfflineRunner:
 
     def close(self) -> None:
         self.runlog.close()
+
+
+def successful_episodes(flat: dict, dataset) -> dict:
+    """The transitions of the episodes of `flat` that reached success."""
+    keep = np.isin(flat["episode"], np.unique(flat["episode"][flat["success"]]))
+    if not keep.any():
+        raise ConfigError(f"dataset {dataset} has no successful episode (run.episodes=successful keeps nothing)")
+    return {k: v[keep] for k, v in flat.items()}
 
 
 def absorbing_success(flat: dict, meta: dict, gamma: float) -> dict:

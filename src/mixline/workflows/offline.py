@@ -1,8 +1,9 @@
 """Learn a policy offline from a dataset written by `collect_dataset`:
 `learn_offline(OfflineSpec(...)) -> OfflineResult`.
 
-Algorithms: CQL(H) on SAC (`cql`), CQL with a BC term (`cql_bc`), implicit Q-learning (`iql`) and
-behaviour cloning (`bc`), with the offline presets (mixline/configs/offline/) plus overrides.
+Algorithms: CQL(H) on SAC (`cql`), CQL with a BC term (`cql_bc`), implicit Q-learning (`iql`),
+behaviour cloning (`bc`) and filtered BC (`filtered_bc`: BC on the successful episodes only,
+`run.episodes=successful`), with the offline presets (mixline/configs/offline/) plus overrides.
 Observations are normalized by the dataset's statistics inside the policy; the deterministic
 policy is exported (TorchScript, ONNX). A resumed run continues its checkpoint exactly.
 """
@@ -15,7 +16,15 @@ from pathlib import Path
 from mixline.config import ConfigError
 from mixline.workflows._log import progress_bar, stderr_log, train_to_end
 
-ALGOS = ("cql", "cql_bc", "iql", "bc")
+ALGOS = ("cql", "cql_bc", "iql", "bc", "filtered_bc")
+IMITATION = ("bc", "filtered_bc")  # copy the data's actions: the baselines offline RL must beat
+# named variants of a learner: (its cql.algo, the overrides that make it)
+VARIANTS = {"filtered_bc": ("bc", ("run.episodes=successful",))}
+
+
+def algo_name(cfg) -> str:
+    """What an offline config learns, by name (filtered BC is BC on the successful episodes)."""
+    return "filtered_bc" if cfg.cql.algo == "bc" and cfg.run.episodes == "successful" else cfg.cql.algo
 RESUME_KEYS = {"run.updates", "run.max_minutes"}  # what --resume may change: the budget
 
 
@@ -69,8 +78,9 @@ def _config(spec: OfflineSpec):
         raise ConfigError("--dataset is required (a folder written by mixline collect)")
     if spec.algo not in ALGOS:
         raise ConfigError(f"unknown offline algorithm {spec.algo!r} (known: {list(ALGOS)})")
-    cfg = make_offline_config(spec.dataset, spec.preset, [f"cql.algo={spec.algo}", *spec.sets])
-    run_dir = Path(spec.run_dir or f"runs/offline/{cfg.cql.algo}-{Path(spec.preset).stem}-s{cfg.run.seed}")
+    algo, extra = VARIANTS.get(spec.algo, (spec.algo, ()))
+    cfg = make_offline_config(spec.dataset, spec.preset, [f"cql.algo={algo}", *extra, *spec.sets])
+    run_dir = Path(spec.run_dir or f"runs/offline/{algo_name(cfg)}-{Path(spec.preset).stem}-s{cfg.run.seed}")
     if (run_dir / "checkpoints" / "latest.pt").exists():
         raise ConfigError(f"{run_dir} already holds a checkpoint; use --resume or another --run-dir")
     return cfg, run_dir, None
@@ -107,7 +117,7 @@ def learn_offline(spec: OfflineSpec) -> OfflineResult | str:
     save_offline_policy(run_dir / "policy_checkpoint.pt", runner.state_dict())
     ts = export_torchscript(runner.algo.actor, run_dir / "policy.pt")
     onnx = export_onnx(runner.algo.actor, run_dir / "policy.onnx")
-    return OfflineResult(run_dir=str(run_dir), algo=cfg.cql.algo, stop=reason, updates=runner.steps,
+    return OfflineResult(run_dir=str(run_dir), algo=algo_name(cfg), stop=reason, updates=runner.steps,
                          wall_clock_s=round(runner.elapsed_s, 1), dataset=cfg.dataset,
                          last=runner.history[-1] if runner.history else {}, policy=str(ts),
                          policy_checkpoint=str(run_dir / "policy_checkpoint.pt"),

@@ -31,7 +31,7 @@ from mixline.data.atomic import atomic_write_text
 from mixline.train.provenance import current
 from mixline.workflows.collect import STAGE_ONLY_KEYS, CollectSpec, collect_dataset
 from mixline.workflows.evaluate import EvalSpec, evaluate
-from mixline.workflows.offline import OfflineSpec, learn_offline
+from mixline.workflows.offline import IMITATION, OfflineSpec, learn_offline
 from mixline.workflows.training import TrainSpec, train
 
 RUN_PRESETS = preset_dir("run")
@@ -355,7 +355,7 @@ class Pipeline:
 
     def _video(self) -> dict:
         """The first offline-RL policy of the recipe (not BC) on one whole-task episode."""
-        algo = next((a for a in self.r.offline_algos if a != "bc"), self.r.offline_algos[0])
+        algo = next((a for a in self.r.offline_algos if a not in IMITATION), self.r.offline_algos[0])
         path = self.out / f"whole_task_{algo}.mp4"
         n = self.r.eval_episode_length
         try:
