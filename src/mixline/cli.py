@@ -8,7 +8,7 @@ import sys
 
 from mixline.config import ConfigError
 
-COMMANDS = ("run", "train", "eval", "collect", "offline", "ablation", "play", "bench", "expert", "report")
+COMMANDS = ("run", "train", "eval", "collect", "offline", "compare", "ablation", "play", "bench", "expert", "report")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -19,7 +19,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--dataset", default=None, help="dataset folder (from mixline collect)")
     p.add_argument("--algo", choices=ALGOS, default="cql",
                    help="cql: CQL(H) on SAC; cql_bc: CQL with a BC term (CQL+BC); iql: implicit Q-learning; "
-                        "bc: behaviour cloning")
+                        "bc: behaviour cloning; filtered_bc: BC on the successful episodes only")
     p.add_argument("--preset", default="cpu", help="mixline/configs/offline/<preset>.yaml or a YAML path")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config key (sections run, cql)")

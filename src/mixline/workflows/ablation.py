@@ -141,18 +141,22 @@ def runs_json(runs: dict, spec: AblationSpec) -> dict:
 
 def parse_arms(spec: str) -> dict[str, str]:
     """{arm name: algo} from "ppo,ppo_cql,placebo=ppo_cql" (a bare ALGO is its own name)."""
-    arms: dict[str, str] = {}
+    return parse_named(spec, ALGOS, "ablation --algos")
+
+
+def parse_named(spec: str, known: tuple[str, ...], what: str) -> dict[str, str]:
+    """{name: algo} from "a,b,name=a" (a bare ALGO is its own name); ALGO one of `known`."""
+    out: dict[str, str] = {}
     for item in (x.strip() for x in spec.split(",") if x.strip()):
         name, _, algo = item.rpartition("=")
-        name = name.strip() or algo.strip()
-        algo = algo.strip()
-        if algo not in ALGOS or name in arms or not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
-            raise ConfigError(f"ablation: --algos item {item!r}: an arm is ALGO or NAME=ALGO with ALGO one of "
-                              f"{list(ALGOS)} and a unique NAME of letters, digits, '_', '.', '-'")
-        arms[name] = algo
-    if not arms:
-        raise ConfigError("ablation: --algos names no arm")
-    return arms
+        name, algo = name.strip() or algo.strip(), algo.strip()
+        if algo not in known or name in out or not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+            raise ConfigError(f"{what}: item {item!r}: each is ALGO or NAME=ALGO with ALGO one of {list(known)} "
+                              "and a unique NAME of letters, digits, '_', '.', '-'")
+        out[name] = algo
+    if not out:
+        raise ConfigError(f"{what}: no algorithm named")
+    return out
 
 
 def run_overrides(sets: list[str], task_sets: list[str], datasets: list[str], tasks: list[str],

@@ -1,0 +1,45 @@
+"""`mixline compare` at smoke size: every (algorithm, seed) learned and evaluated on the same
+episodes, the JSON and table, a finished run kept on a second call, bad input refused."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mixline.cli import main
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "expert"
+    assert main(["collect", "--source", "expert", "--episodes", "2", "--num-envs", "2", "--seed", "1", "--out",
+                 str(out), "--set", "env.episode_length=30", "--threads", "1", "--quiet"]) == 0
+    return out
+
+
+def test_compare_learns_every_algorithm_and_seed_and_reports(dataset, tmp_path, capsys):
+    args = ["compare", f"short={dataset}", "--algos", "bc,iql,iql_hot=iql", "--algo-set", "iql_hot:cql.beta=10",
+            "--seeds", "2", "--set", "run.updates=20", "--set", "run.log_every=10", "--set", "cql.batch_size=16",
+            "--episodes", "2", "--out", str(tmp_path / "c"), "--json", str(tmp_path / "c.json"), "--quiet"]
+    assert main(args) == 0
+    assert "| short | 0.0% | iql_hot | 2 |" in capsys.readouterr().out
+    d = json.loads((tmp_path / "c.json").read_text())["datasets"]["short"]
+    assert d["data_success"] == 0.0 and d["data_episodes"] == 2
+    assert [(r["algo"], r["seed"]) for r in d["runs"]] == [(a, s) for a in ("bc", "iql", "iql_hot") for s in (0, 1)]
+    assert all(r["updates"] == 20 and 0 <= r["success"] <= 1 for r in d["runs"])
+    assert set(d["summary"]) == {"bc", "iql", "iql_hot"} and d["test"]["imitation"] == "bc"
+    hot = json.loads((tmp_path / "c" / "short" / "iql_hot" / "s0" / "eval.json").read_text())
+    assert hot["offline"]["algo"] == "iql" and hot["episodes"] == 2
+    mtime = (tmp_path / "c" / "short" / "bc" / "s0" / "eval.json").stat().st_mtime
+    assert main(args) == 0  # finished runs are kept
+    assert (tmp_path / "c" / "short" / "bc" / "s0" / "eval.json").stat().st_mtime == mtime
+
+
+@pytest.mark.parametrize("extra,needle", [(["--algos", "ppo"], "ALGO or NAME=ALGO"),
+                                          (["--algo-set", "nope:cql.beta=1"], "--algo-set NAME:KEY=VALUE"),
+                                          (["--seeds", "0"], "--seeds")])
+def test_compare_refuses_bad_input(dataset, tmp_path, extra, needle, capsys):
+    assert main(["compare", str(dataset), "--out", str(tmp_path), *extra]) == 2
+    assert needle in capsys.readouterr().err
+    assert main(["compare", str(tmp_path / "missing")]) == 2
+    assert "not a dataset folder" in capsys.readouterr().err
