@@ -20,10 +20,12 @@ def make(**kw):
     return env
 
 
-def drive(env, arms, close=True, lift=0.15, hold_steps=60):
-    """Scripted grasp (and lift) with the given arms through the env's joint targets."""
+def drive(env, arms, close=True, lift=0.15, hold_steps=60, cup_offset=(0.0, 0.0, 0.0)):
+    """Scripted grasp (and lift) with the given arms through the env's joint targets; the cup
+    grasped `cup_offset` (m, world frame) away from its grasp site."""
     d = env.backend.datas[0]
-    plans = {obj: grasp_waypoints(obj, d.site(f"{obj}_grasp").xpos.copy(), lift=lift) for obj in arms}
+    shift = {"spoon": np.zeros(3), "cup": np.array(cup_offset)}
+    plans = {obj: grasp_waypoints(obj, d.site(f"{obj}_grasp").xpos.copy() + shift[obj], lift=lift) for obj in arms}
     zero = torch.zeros(1, 18)
     log = []
 
@@ -71,6 +73,18 @@ def test_incomplete_grasp_lift_does_not_count(case):
         log = drive(env, ["spoon", "cup"], lift=0.05)
     else:
         log = drive(env, ["spoon" if case == "only_spoon" else "cup"])
+    assert not any(x[0] or x[1] for x in log)
+    env.close()
+
+
+def test_a_cup_pinched_3cm_off_its_grasp_site_is_held_and_lifted_but_no_success():
+    """Both fingers on the cup and lifted, but 3 cm above its grasp site: not a stage-1 success
+    (its grasp site is farther than hold_radius from the TCP)."""
+    env = make()
+    log = drive(env, ["spoon", "cup"], cup_offset=(0.0, 0.0, 0.03))
+    st = env.task.state()
+    assert bool(st.held[0].all()) and bool((st.obj_height[0] >= 0.10).all()), (st.held, st.obj_height)
+    assert float(st.grip_distance[0, 1]) > env.task.cfg.hold_radius
     assert not any(x[0] or x[1] for x in log)
     env.close()
 
@@ -149,7 +163,7 @@ def test_full_task_advances_through_the_stages_in_order(monkeypatch, observe_sta
     With observe_stage, the observation after each step carries the stage reached in that step."""
     from mixline.tasks.coffee import success as S
     script = {"lift": False, "insert": False, "turns": 0.0}
-    monkeypatch.setattr(S, "arm_lifted_and_held", lambda st, h: torch.tensor([[script["lift"]] * 2]))
+    monkeypatch.setattr(S, "arm_lifted_and_held", lambda st, h, r: torch.tensor([[script["lift"]] * 2]))
     monkeypatch.setattr(S, "inserted", lambda st, d, u: torch.tensor([script["insert"]]))
     monkeypatch.setattr(S.Progress, "stir", lambda self, st, stirring: torch.where(
         stirring, torch.tensor([script["turns"]], dtype=torch.float64), 0.0))
@@ -279,7 +293,7 @@ def test_auto_hold_never_closes_an_open_gripper_on_contact_alone(monkeypatch):
 
 def test_truncate_on_success_ends_the_episode_without_terminating(monkeypatch):
     from mixline.tasks.coffee import success as S
-    monkeypatch.setattr(S, "arm_lifted_and_held", lambda st, h: torch.ones(st.q.shape[0], 2, dtype=torch.bool))
+    monkeypatch.setattr(S, "arm_lifted_and_held", lambda st, h, r: torch.ones(st.q.shape[0], 2, dtype=torch.bool))
     env = mixline.make_env("coffee/grasp_lift", num_envs=1, seed=0, success_hold_steps=3, truncate_on_success=True)
     env.reset()
     flags = []

@@ -1,8 +1,9 @@
 """Success predicates of the coffee stages, on `CoffeeState` (pure, batched), and the per-env
 progress tracker that turns instantaneous conditions into stage success.
 
-- grasp_lift: each object touched by both fingers of its gripper and lifted `lift_height` above its
-  rest height, for `success_hold_steps` consecutive steps.
+- grasp_lift: each object touched by both fingers of its gripper, its grasp site within
+  `hold_radius` of the gripper's TCP (a grasp where it is meant to be, not a pinch at its edge), and
+  lifted `lift_height` above its rest height, for `success_hold_steps` consecutive steps.
 - insert: the spoon tip inside the cup (radially within the inner wall, between the bottom and
   `insert_depth` below the rim) with both objects held, the cup upright (tilt < `upright_deg`) and
   the arms `insert_clearance` apart, for `success_hold_steps` consecutive steps.
@@ -21,13 +22,16 @@ from mixline.sim import scene
 from mixline.tasks.coffee.state import CoffeeState
 
 
-def arm_lifted_and_held(s: CoffeeState, lift_height: float) -> torch.Tensor:
-    """(N, 2): each object held by both fingers of its gripper and lifted lift_height."""
-    return s.held & (s.obj_height >= lift_height)
+def arm_lifted_and_held(s: CoffeeState, lift_height: float, hold_radius: float) -> torch.Tensor:
+    """(N, 2): each object held by both fingers of its gripper with its grasp site within hold_radius
+    of the TCP, and lifted lift_height. (Recipe seed 3's stage-1 policy held the cup by both fingers
+    3 cm from its grasp site in a fifth of its successes, and the insert policy lost it there within
+    its first steps: docs/notebook/2026-12-18.md.)"""
+    return s.held & (s.grip_distance < hold_radius) & (s.obj_height >= lift_height)
 
 
-def lifted_and_held(s: CoffeeState, lift_height: float) -> torch.Tensor:
-    return arm_lifted_and_held(s, lift_height).all(1)
+def lifted_and_held(s: CoffeeState, lift_height: float, hold_radius: float) -> torch.Tensor:
+    return arm_lifted_and_held(s, lift_height, hold_radius).all(1)
 
 
 def cup_upright(s: CoffeeState, max_tilt_deg: float) -> torch.Tensor:

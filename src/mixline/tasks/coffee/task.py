@@ -228,7 +228,7 @@ class CoffeeTask(Task):
             # per arm: its own object held and lifted (the wait rule's sub-goal). Only while stage 1
             # is worked on: later stages lower the objects on purpose, and a stale sub-goal would
             # freeze an arm under the wait rule of a chained policy.
-            lifted = success.arm_lifted_and_held(st, c.lift_height) & ~failure[:, None]
+            lifted = success.arm_lifted_and_held(st, c.lift_height, c.hold_radius) & ~failure[:, None]
             extras["grasp_lift_now"] = lifted.all(1)
             extras["subgoal"] = lifted & (stage == 0)[:, None]
             # per arm: its own object held by both fingers (the paper's wait-training grasp phases)
