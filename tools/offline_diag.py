@@ -1,0 +1,84 @@
+"""Where an offline Q-learner's policy leaves its data, and what its Q ranks high: on transitions
+of the dataset, per stage, the policy's deterministic action against the data's (RMS per action
+dim, and of the arm-joint and finger dims apart), Q(s, π(s)) − Q(s, a_data) (the critics' minimum),
+how often the policy's action is ranked above the data's, and Q of the data's actions against
+their Monte-Carlo discounted returns (how far the critic extrapolates).
+
+    python tools/offline_diag.py OFFLINE_RUN [--dataset DIR] [--samples 4096] [--seed 0]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from mixline.algos.cql import make_offline_algo
+from mixline.data.dataset import dataset_meta, load_flat, open_dataset
+from mixline.train.offline import OfflineConfig, absorbing_success, load_offline
+
+
+def discounted_returns(flat: dict, gamma: float) -> np.ndarray:
+    """Per transition the discounted sum of the rewards to its episode's end (no bootstrap)."""
+    out = np.zeros(len(flat["rewards"]), np.float64)
+    acc = 0.0
+    for i in range(len(out) - 1, -1, -1):
+        last = i == len(out) - 1 or flat["episode"][i + 1] != flat["episode"][i]
+        acc = flat["rewards"][i] + (0.0 if last else gamma * acc)
+        out[i] = acc
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run")
+    ap.add_argument("--dataset", default=None, help="default: the run's own")
+    ap.add_argument("--samples", type=int, default=4096)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    ckpt = load_offline(args.run)
+    cfg = OfflineConfig.from_dict(ckpt["config"])
+    if cfg.cql.algo == "bc":
+        raise SystemExit("a BC run has no critic")
+    spec = ckpt["model_spec"]
+    algo = make_offline_algo(cfg.cql, spec["obs_dim"], spec["action_dim"])
+    algo.load_state_dict(ckpt["algo"])
+    path = args.dataset or cfg.dataset
+    flat = load_flat(path)
+    if cfg.cql.success == "absorbing":
+        flat = absorbing_success(flat, dataset_meta(open_dataset(path)), cfg.cql.gamma)
+    ret = discounted_returns(flat, cfg.cql.gamma) * cfg.cql.reward_scale
+    rng = np.random.default_rng(args.seed)
+    idx = rng.choice(len(flat["actions"]), size=min(args.samples, len(flat["actions"])), replace=False)
+    obs = torch.as_tensor(flat["observations"][idx])
+    a_data = torch.as_tensor(flat["actions"][idx])
+    with torch.no_grad():
+        a_pi = algo.actor(obs)
+        q_pi = algo.critic(obs, a_pi).min(0).values
+        q_data = algo.critic(obs, a_data).min(0).values
+    stage = flat["stage"][idx]
+    fingers = np.r_[7:9, 16:18]  # per arm: 7 joints, then 2 fingers
+    joints = np.setdiff1d(np.arange(a_data.shape[1]), fingers)
+    rows = {}
+    for k in sorted(set(stage.tolist())) + ["all"]:
+        m = np.ones(len(idx), bool) if k == "all" else stage == k
+        if not m.any():
+            continue
+        d = (a_pi - a_data).numpy()[m]
+        gap = (q_pi - q_data).numpy()[m]
+        rows[str(k)] = {"transitions": int(m.sum()),
+                        "action_rms": float(np.sqrt((d ** 2).mean())),
+                        "action_rms_joints": float(np.sqrt((d[:, joints] ** 2).mean())),
+                        "action_rms_fingers": float(np.sqrt((d[:, fingers] ** 2).mean())),
+                        "q_pi_minus_q_data_mean": float(gap.mean()),
+                        "policy_ranked_above_data": float((gap > 0).mean()),
+                        "q_data_mean": float(q_data.numpy()[m].mean()),
+                        "mc_return_mean": float(ret[idx][m].mean())}
+    print(json.dumps({"run": args.run, "algo": cfg.cql.algo, "success": cfg.cql.success, "updates": algo.steps,
+                      "by_stage_reached": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
