@@ -396,6 +396,31 @@ def test_filtered_bc_copies_the_successful_episodes_only(tmp_path, capsys):
         successful_episodes(load_flat(none), none)
 
 
+def test_critic_diagnostics_are_logged_and_change_nothing_learned(tmp_path):
+    """Every run.diag_every updates: Q of data, policy and random actions, the policy's distance
+    from the data, the success AUC; a run without them learns the same networks bit for bit."""
+    from mixline.train.offline import roc_auc
+    path = _dataset(tmp_path / "d", episodes=8, failed_every=2)
+    params = {}
+    for every in (20, 0):
+        cfg = build_offline(str(path), {"run": {"updates": 40, "log_every": 20, "checkpoint_every": 40,
+                                                "diag_every": every, "diag_samples": 64},
+                                        "cql": {"algo": "cql", "hidden": [32, 32], "batch_size": 32, "num_actions": 2}})
+        runner = OfflineRunner(cfg, tmp_path / f"r{every}", writer=False)
+        runner.train()
+        params[every] = [p.detach().clone() for p in runner.algo.parameters()]
+        if every:
+            rec = runner.history[-1]
+            assert {"diag/action_rms", "diag/q_data", "diag/q_policy", "diag/q_random",
+                    "diag/policy_above_data", "diag/success_auc"} <= set(rec)
+            assert 0.0 <= rec["diag/success_auc"] <= 1.0 and rec["diag/action_rms"] > 0
+        else:
+            assert not any(k.startswith("diag/") for r in runner.history for k in r)
+        runner.close()
+    assert all(torch.equal(a, b) for a, b in zip(params[20], params[0]))
+    assert roc_auc(torch.tensor([3.0, 2.0, 1.0, 1.0]), torch.tensor([1, 1, 0, 1])) == pytest.approx((1 + 1 + 0.5) / 3)
+
+
 def test_absorbing_success_makes_the_success_step_terminal_with_its_value():
     """cql.success absorbing: the last transition of each successful episode (a time-out) becomes
     terminal and gains γ/(1 − γ) × the full task's per-step pay after success (its last stage

@@ -47,11 +47,18 @@ class OfflineRunConfig:
     # "successful": learn from the episodes that reached the task's success only (BC on them is
     # filtered BC, `--algo filtered_bc`); "all": every episode
     episodes: str = "all"
+    # what the critic learned, every diag_every updates on a fixed sample of diag_samples transitions
+    # (drawn once from its own seed: learning is the same with or without): `diagnostics` (0 = off)
+    diag_every: int = 1000
+    diag_samples: int = 2048
 
     def validate(self) -> None:
         for key in ("updates", "log_every", "checkpoint_every"):
             require(getattr(self, key) >= 1, f"config key 'run.{key}' must be >= 1, got {getattr(self, key)}")
         require(self.max_minutes >= 0, f"config key 'run.max_minutes' must be >= 0, got {self.max_minutes}")
+        require(self.diag_every >= 0 and self.diag_samples >= 2,
+                f"config keys 'run.diag_every' must be >= 0 and 'run.diag_samples' >= 2, got "
+                f"{self.diag_every}, {self.diag_samples}")
         require(self.episodes in ("all", "successful"),
                 f"config key 'run.episodes' must be all or successful, got {self.episodes!r}")
 
@@ -106,6 +113,11 @@ class OfflineRunner:
         if cfg.cql.success == "absorbing":
             flat = absorbing_success(flat, self.meta, cfg.cql.gamma)
         self.data = {k: torch.as_tensor(flat[k]) for k in BATCH_KEYS}
+        pick = np.random.default_rng(cfg.run.seed + 17).choice(len(flat["actions"]),
+                                                               min(cfg.run.diag_samples, len(flat["actions"])),
+                                                               replace=False)
+        self.diag_batch = {"observations": self.data["observations"][pick], "actions": self.data["actions"][pick],
+                           "success": torch.as_tensor(flat["success"][pick])}
         self.size = len(self.data["actions"])
         if self.size < 2:
             raise ConfigError(f"dataset {cfg.dataset} has {self.size} transitions; need at least 2")
@@ -189,6 +201,8 @@ class OfflineRunner:
                         sums[k] = sums[k] + v if k in sums else v
                     n += 1
                     if self.steps % self.cfg.run.log_every == 0:
+                        if self.cfg.run.diag_every and self.steps % self.cfg.run.diag_every == 0:
+                            sums.update({k: v * n for k, v in diagnostics(self.algo, self.diag_batch).items()})
                         rec = self._record(sums, n, time.perf_counter() - t_log)
                         sums, n, t_log = {}, 0, time.perf_counter()
                         if progress is not None:
@@ -205,6 +219,38 @@ class OfflineRunner:
 
     def close(self) -> None:
         self.runlog.close()
+
+
+@torch.no_grad()
+def diagnostics(algo, b: dict) -> dict[str, float]:
+    """What the learner's networks say about the fixed sample `b` (observations, actions, success
+    of each transition's episode): the deterministic policy's distance from the data's actions
+    (RMS); with a critic, Q (the critics' minimum) of the data's actions, of the policy's and of
+    uniform random actions, and the ROC AUC with which Q(s, a_data) ranks states of successful
+    episodes above those of failed ones (NaN when the sample has only one kind)."""
+    obs, act = b["observations"], b["actions"]
+    a_pi = algo.actor(obs)
+    out = {"diag/action_rms": float(((a_pi - act) ** 2).mean().sqrt())}
+    critic = getattr(algo, "critic", None)
+    if critic is None:
+        return out
+    gen = torch.Generator().manual_seed(0)
+    rand = torch.rand(act.shape, generator=gen) * 2 - 1
+    q = {name: critic(obs, a).min(0).values for name, a in (("data", act), ("policy", a_pi), ("random", rand))}
+    out.update({f"diag/q_{name}": float(v.mean()) for name, v in q.items()})
+    out["diag/policy_above_data"] = float((q["policy"] > q["data"]).float().mean())
+    out["diag/success_auc"] = roc_auc(q["data"], b["success"])
+    return out
+
+
+def roc_auc(score: torch.Tensor, positive: torch.Tensor) -> float:
+    """P(score of a positive > score of a negative), ties counting half (Mann–Whitney U / n₊n₋)."""
+    pos, neg = score[positive.bool()], score[~positive.bool()]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    greater = (pos[:, None] > neg[None, :]).float().mean()
+    ties = (pos[:, None] == neg[None, :]).float().mean()
+    return float(greater + 0.5 * ties)
 
 
 def successful_episodes(flat: dict, dataset) -> dict:

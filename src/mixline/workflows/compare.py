@@ -113,7 +113,9 @@ def compare_offline(spec: CompareSpec) -> dict:
                 ev = json.loads(ev_path.read_text())
                 runs.append({"algo": name, "learner": algo, "seed": s, "run_dir": str(d),
                              "success": ev["success_rate"], "success_ci95": ev["success_ci95"],
-                             "updates": ev["offline"]["updates"], "wall_s": ev["offline"]["wall_clock_s"]})
+                             "updates": ev["offline"]["updates"], "wall_s": ev["offline"]["wall_clock_s"],
+                             "diagnostics": {k: v for k, v in ev["offline"]["last"].items()
+                                             if k.startswith(("diag/", "cql/"))}})
         summary = {}
         for name in algos:
             xs = [r["success"] for r in runs if r["algo"] == name]
