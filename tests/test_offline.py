@@ -145,6 +145,17 @@ def test_offline_cli_trains_exports_and_refuses_bad_input(tmp_path, capsys):
     assert "no dataset" in capsys.readouterr().err
     assert main(["offline", "--dataset", str(path), "--preset", "smoke", "--set", "cql.batchsize=3"]) == 2
     assert "batch_size" in capsys.readouterr().err
+    # the learner's device: cpu named explicitly learns the same networks; an unknown one is refused
+    for name, extra in (("default", []), ("cpu", ["--set", "run.device=cpu"])):
+        assert main(["offline", "--dataset", str(path), "--preset", "smoke", "--run-dir", str(tmp_path / name),
+                     "--quiet", *extra]) == 0
+    capsys.readouterr()
+    pair = [torch.jit.load(str(tmp_path / name / "policy.pt")).parameters() for name in ("default", "cpu")]
+    assert all(torch.equal(a, b) for a, b in zip(*pair))
+    for bad, needle in (("tpu", "must be cpu, cuda or cuda:N"), ("cuda:x", "must be cpu, cuda or cuda:N")):
+        assert main(["offline", "--dataset", str(path), "--preset", "smoke", "--set", f"run.device={bad}"]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and len(err.strip().splitlines()) == 1
 
 
 def test_torchrun_two_cpu_ranks_train_offline_on_shards_in_sync(tmp_path):

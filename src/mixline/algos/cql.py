@@ -229,15 +229,16 @@ class CQLConfig:
         return list(self.actor_hidden or self.hidden)
 
 
-def build_actor(cfg: CQLConfig, obs_dim: int, action_dim: int):
-    """(actor, its Adam) of an offline learner."""
-    actor = TanhGaussianActor(obs_dim, action_dim, cfg.actor_layers, cfg.activation)
+def build_actor(cfg: CQLConfig, obs_dim: int, action_dim: int, device="cpu"):
+    """(actor, its Adam) of an offline learner, on `device`."""
+    actor = TanhGaussianActor(obs_dim, action_dim, cfg.actor_layers, cfg.activation).to(device)
     return actor, torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
 
 
 def build_critics(cfg: CQLConfig, obs_dim: int, action_dim: int, obs_norm: RunningNorm):
-    """(Q ensemble, its frozen Polyak target, its Adam), all on the actor's normalizer."""
-    critic = QEnsemble(obs_dim, action_dim, list(cfg.hidden), cfg.activation, obs_norm, cfg.num_critics)
+    """(Q ensemble, its frozen Polyak target, its Adam), all on the actor's normalizer (and its device)."""
+    critic = QEnsemble(obs_dim, action_dim, list(cfg.hidden), cfg.activation, obs_norm,
+                       cfg.num_critics).to(obs_norm.mean.device)
     target = copy.deepcopy(critic).requires_grad_(False)
     target.obs_norm = obs_norm  # one normalizer for all networks
     return critic, target, torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
@@ -247,16 +248,16 @@ class CQL:
     """Networks, optimizers and the update. `update(batch)` takes a dict of (B, ...) tensors:
     observations, actions, rewards, next_observations, terminals."""
 
-    def __init__(self, cfg: CQLConfig, obs_dim: int, action_dim: int):
+    def __init__(self, cfg: CQLConfig, obs_dim: int, action_dim: int, device="cpu"):
         self.cfg, self.action_dim = cfg, action_dim
-        self.actor, self.actor_opt = build_actor(cfg, obs_dim, action_dim)
+        self.actor, self.actor_opt = build_actor(cfg, obs_dim, action_dim, device)
         self.steps = 0
         if cfg.algo == "bc":
             return
         self.critic, self.critic_target, self.critic_opt = build_critics(cfg, obs_dim, action_dim, self.actor.obs_norm)
-        self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=True)
+        self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=device, requires_grad=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
-        self.log_alpha_prime = torch.zeros((), requires_grad=True)
+        self.log_alpha_prime = torch.zeros((), device=device, requires_grad=True)
         self.alpha_prime_opt = torch.optim.Adam([self.log_alpha_prime], lr=cfg.alpha_prime_lr)
 
     # -- state ------------------------------------------------------------------------------
@@ -349,8 +350,8 @@ class CQL:
         bellman = 0.5 * ((q_data - target) ** 2).mean(1).sum()
 
         # CQL(H) gap, importance sampled: all 3n sampled actions of every state in one call
-        rand = torch.rand((bsz, n, self.action_dim)) * 2 - 1
-        uniform_logp = torch.full((bsz, n), self.action_dim * math.log(0.5))
+        rand = torch.rand((bsz, n, self.action_dim), device=obs.device) * 2 - 1
+        uniform_logp = torch.full((bsz, n), self.action_dim * math.log(0.5), device=obs.device)
         q_sampled = self.critic(obs, torch.cat([rand, a_nxt, a_cur], 1))  # (E, B, 3n)
         gap = conservative_gap(q_sampled, torch.cat([uniform_logp, logp_nxt, logp_cur], 1), q_data, cfg.temperature)
         if cfg.lagrange:
@@ -359,7 +360,7 @@ class CQL:
             ap_loss = -(alpha_prime * cfg.min_q_weight * (gap.detach() - cfg.target_gap)).mean()
             self._step(self.alpha_prime_opt, ap_loss, [self.log_alpha_prime])
         else:
-            alpha_prime = torch.ones(())
+            alpha_prime = torch.ones((), device=obs.device)
             cql = cfg.min_q_weight * gap.sum()
         self._step(self.critic_opt, bellman + cql, self.critic.parameters())
 
@@ -372,9 +373,9 @@ class CQL:
         return {k: v.detach() for k, v in stats.items()}
 
 
-def make_offline_algo(cfg: CQLConfig, obs_dim: int, action_dim: int):
-    """The learner `cfg.algo` names: CQL (or its BC mode) or IQL, all with the same interface."""
+def make_offline_algo(cfg: CQLConfig, obs_dim: int, action_dim: int, device="cpu"):
+    """The learner `cfg.algo` names: CQL (or its BC mode) or IQL, all with the same interface, on `device`."""
     if cfg.algo == "iql":
         from mixline.algos.iql import IQL
-        return IQL(cfg, obs_dim, action_dim)
-    return CQL(cfg, obs_dim, action_dim)
+        return IQL(cfg, obs_dim, action_dim, device)
+    return CQL(cfg, obs_dim, action_dim, device)

@@ -45,11 +45,11 @@ class IQL:
     """Networks, optimizers and the update. `update(batch)` takes a dict of (B, ...) tensors:
     observations, actions, rewards, next_observations, terminals."""
 
-    def __init__(self, cfg: CQLConfig, obs_dim: int, action_dim: int):
+    def __init__(self, cfg: CQLConfig, obs_dim: int, action_dim: int, device="cpu"):
         self.cfg, self.action_dim = cfg, action_dim
-        self.actor, self.actor_opt = build_actor(cfg, obs_dim, action_dim)
+        self.actor, self.actor_opt = build_actor(cfg, obs_dim, action_dim, device)
         self.critic, self.critic_target, self.critic_opt = build_critics(cfg, obs_dim, action_dim, self.actor.obs_norm)
-        self.value = ValueNet(obs_dim, list(cfg.hidden), cfg.activation, self.actor.obs_norm)
+        self.value = ValueNet(obs_dim, list(cfg.hidden), cfg.activation, self.actor.obs_norm).to(device)
         self.value_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.critic_lr)
         self.steps = 0
 

@@ -28,7 +28,7 @@ class RunningNorm(nn.Module):
         x = x.reshape(-1, self.mean.shape[0]).to(torch.float64)
         from mixline import distributed
         if distributed.enabled():  # the batch is every rank's: sum count, Σx, Σx² over ranks
-            s = distributed.sum_tensor(torch.cat([torch.tensor([float(x.shape[0])], dtype=x.dtype),
+            s = distributed.sum_tensor(torch.cat([torch.tensor([float(x.shape[0])], dtype=x.dtype, device=x.device),
                                                   x.sum(0), (x * x).sum(0)]))
             n, d = int(s[0].item()), x.shape[1]
             if n == 0:

@@ -51,6 +51,9 @@ class OfflineRunConfig:
     # (drawn once from its own seed: learning is the same with or without): `diagnostics` (0 = off)
     diag_every: int = 1000
     diag_samples: int = 2048
+    # where the networks learn: cpu, cuda or cuda:N (the dataset is moved there once and batches are
+    # gathered there; checkpoints load on any device)
+    device: str = "cpu"
 
     def validate(self) -> None:
         for key in ("updates", "log_every", "checkpoint_every"):
@@ -59,6 +62,7 @@ class OfflineRunConfig:
         require(self.diag_every >= 0 and self.diag_samples >= 2,
                 f"config keys 'run.diag_every' must be >= 0 and 'run.diag_samples' >= 2, got "
                 f"{self.diag_every}, {self.diag_samples}")
+        learner_device(self.device, check_available=False)
         require(self.episodes in ("all", "successful"),
                 f"config key 'run.episodes' must be all or successful, got {self.episodes!r}")
 
@@ -112,18 +116,19 @@ class OfflineRunner:
             flat = successful_episodes(flat, cfg.dataset)
         if cfg.cql.success == "absorbing":
             flat = absorbing_success(flat, self.meta, cfg.cql.gamma)
-        self.data = {k: torch.as_tensor(flat[k]) for k in BATCH_KEYS}
+        self.device = learner_device(cfg.run.device)
+        self.data = {k: torch.as_tensor(flat[k]).to(self.device) for k in BATCH_KEYS}
         pick = np.random.default_rng(cfg.run.seed + 17).choice(len(flat["actions"]),
                                                                min(cfg.run.diag_samples, len(flat["actions"])),
                                                                replace=False)
         self.diag_batch = {"observations": self.data["observations"][pick], "actions": self.data["actions"][pick],
-                           "success": torch.as_tensor(flat["success"][pick])}
+                           "success": torch.as_tensor(flat["success"][pick]).to(self.device)}
         self.size = len(self.data["actions"])
         if self.size < 2:
             raise ConfigError(f"dataset {cfg.dataset} has {self.size} transitions; need at least 2")
         self.obs_dim, self.action_dim = self.data["observations"].shape[1], self.data["actions"].shape[1]
         torch.manual_seed(cfg.run.seed)
-        self.algo = make_offline_algo(cfg.cql, self.obs_dim, self.action_dim)
+        self.algo = make_offline_algo(cfg.cql, self.obs_dim, self.action_dim, self.device)
         self.algo.actor.obs_norm.update(self.data["observations"])  # dataset statistics, fixed from here
         rank, k = distributed.rank(), distributed.world_size()
         distributed.broadcast_tensors(self.algo.parameters())
@@ -166,6 +171,7 @@ class OfflineRunner:
 
     def batch(self) -> dict[str, torch.Tensor]:
         idx = self.shard[torch.randint(len(self.shard), (self.cfg.cql.batch_size,), generator=self.generator)]
+        idx = idx.to(self.device)  # drawn on the CPU generator: the same batches on every device
         return {k: v[idx] for k, v in self.data.items()}
 
     def done_reason(self) -> str | None:
@@ -221,6 +227,19 @@ class OfflineRunner:
         self.runlog.close()
 
 
+def learner_device(name: str, check_available: bool = True) -> torch.device:
+    """`run.device` as a torch device: cpu, cuda or cuda:N (and, with `check_available`, visible)."""
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"config key 'run.device' must be cpu, cuda or cuda:N, got {name!r}")
+    if check_available and dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"config key 'run.device' is {name!r}, but no CUDA device is visible to torch")
+    return dev
+
+
 @torch.no_grad()
 def diagnostics(algo, b: dict) -> dict[str, float]:
     """What the learner's networks say about the fixed sample `b` (observations, actions, success
@@ -235,7 +254,7 @@ def diagnostics(algo, b: dict) -> dict[str, float]:
     if critic is None:
         return out
     gen = torch.Generator().manual_seed(0)
-    rand = torch.rand(act.shape, generator=gen) * 2 - 1
+    rand = (torch.rand(act.shape, generator=gen) * 2 - 1).to(act.device)
     q = {name: critic(obs, a).min(0).values for name, a in (("data", act), ("policy", a_pi), ("random", rand))}
     out.update({f"diag/q_{name}": float(v.mean()) for name, v in q.items()})
     out["diag/policy_above_data"] = float((q["policy"] > q["data"]).float().mean())

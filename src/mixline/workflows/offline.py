@@ -9,6 +9,7 @@ policy is exported (TorchScript, ONNX). A resumed run continues its checkpoint e
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -115,8 +116,9 @@ def learn_offline(spec: OfflineSpec) -> OfflineResult | str:
     if not distributed.is_main():
         return reason
     save_offline_policy(run_dir / "policy_checkpoint.pt", runner.state_dict())
-    ts = export_torchscript(runner.algo.actor, run_dir / "policy.pt")
-    onnx = export_onnx(runner.algo.actor, run_dir / "policy.onnx")
+    actor = copy.deepcopy(runner.algo.actor).cpu()  # exported for the CPU (runs anywhere)
+    ts = export_torchscript(actor, run_dir / "policy.pt")
+    onnx = export_onnx(actor, run_dir / "policy.onnx")
     return OfflineResult(run_dir=str(run_dir), algo=algo_name(cfg), stop=reason, updates=runner.steps,
                          wall_clock_s=round(runner.elapsed_s, 1), dataset=cfg.dataset,
                          last=runner.history[-1] if runner.history else {}, policy=str(ts),
