@@ -1,8 +1,9 @@
-"""Where an offline Q-learner's policy leaves its data, and what its Q ranks high: on transitions
+"""Where an offline policy leaves its data, and what its Q ranks high: on transitions
 of the dataset, per stage, the policy's deterministic action against the data's (RMS per action
 dim, and of the arm-joint and finger dims apart), Q(s, π(s)) − Q(s, a_data) (the critics' minimum),
 how often the policy's action is ranked above the data's, and Q of the data's actions against
-their Monte-Carlo discounted returns (how far the critic extrapolates).
+their Monte-Carlo discounted returns (how far the critic extrapolates). A BC run: the action
+distances only (the Q figures are NaN).
 
     python tools/offline_diag.py OFFLINE_RUN [--dataset DIR] [--samples 4096] [--seed 0]
 """
@@ -40,8 +41,6 @@ def main() -> None:
     torch.set_num_threads(1)
     ckpt = load_offline(args.run)
     cfg = OfflineConfig.from_dict(ckpt["config"])
-    if cfg.cql.algo == "bc":
-        raise SystemExit("a BC run has no critic")
     spec = ckpt["model_spec"]
     algo = make_offline_algo(cfg.cql, spec["obs_dim"], spec["action_dim"])
     algo.load_state_dict(ckpt["algo"])
@@ -54,10 +53,11 @@ def main() -> None:
     idx = rng.choice(len(flat["actions"]), size=min(args.samples, len(flat["actions"])), replace=False)
     obs = torch.as_tensor(flat["observations"][idx])
     a_data = torch.as_tensor(flat["actions"][idx])
+    critic = getattr(algo, "critic", None)  # BC has none: its action distance only
     with torch.no_grad():
         a_pi = algo.actor(obs)
-        q_pi = algo.critic(obs, a_pi).min(0).values
-        q_data = algo.critic(obs, a_data).min(0).values
+        q_pi = critic(obs, a_pi).min(0).values if critic is not None else torch.full((len(idx),), float("nan"))
+        q_data = critic(obs, a_data).min(0).values if critic is not None else torch.full((len(idx),), float("nan"))
     stage = flat["stage"][idx]
     fingers = np.r_[7:9, 16:18]  # per arm: 7 joints, then 2 fingers
     joints = np.setdiff1d(np.arange(a_data.shape[1]), fingers)
