@@ -1,9 +1,9 @@
 """Where an offline policy leaves its data, and what its Q ranks high: on transitions
-of the dataset, per stage, the policy's deterministic action against the data's (RMS per action
-dim, and of the arm-joint and finger dims apart), Q(s, π(s)) − Q(s, a_data) (the critics' minimum),
-how often the policy's action is ranked above the data's, and Q of the data's actions against
-their Monte-Carlo discounted returns (how far the critic extrapolates). A BC run: the action
-distances only (the Q figures are NaN).
+of the dataset, per stage, the policy's deterministic action against the data's (the runner's
+`diagnostics`: action RMS, Q of the data's, the policy's and random actions, how often the policy's
+action is ranked above the data's, the success AUC), the RMS of the arm-joint and finger dims apart,
+and the Monte-Carlo discounted returns to set Q of the data's actions against. A BC run: the action
+distances only (it has no critic).
 
     python tools/offline_diag.py OFFLINE_RUN [--dataset DIR] [--samples 4096] [--seed 0]
 """
@@ -17,7 +17,7 @@ import torch
 
 from mixline.algos.cql import make_offline_algo
 from mixline.data.dataset import dataset_meta, load_flat, open_dataset
-from mixline.train.offline import OfflineConfig, absorbing_success, load_offline
+from mixline.train.offline import OfflineConfig, absorbing_success, diagnostics, load_offline
 
 
 def discounted_returns(flat: dict, gamma: float) -> np.ndarray:
@@ -51,30 +51,23 @@ def main() -> None:
     ret = discounted_returns(flat, cfg.cql.gamma) * cfg.cql.reward_scale
     rng = np.random.default_rng(args.seed)
     idx = rng.choice(len(flat["actions"]), size=min(args.samples, len(flat["actions"])), replace=False)
-    obs = torch.as_tensor(flat["observations"][idx])
-    a_data = torch.as_tensor(flat["actions"][idx])
-    critic = getattr(algo, "critic", None)  # BC has none: its action distance only
+    batch = {"observations": torch.as_tensor(flat["observations"][idx]),
+             "actions": torch.as_tensor(flat["actions"][idx]), "success": torch.as_tensor(flat["success"][idx])}
     with torch.no_grad():
-        a_pi = algo.actor(obs)
-        q_pi = critic(obs, a_pi).min(0).values if critic is not None else torch.full((len(idx),), float("nan"))
-        q_data = critic(obs, a_data).min(0).values if critic is not None else torch.full((len(idx),), float("nan"))
+        err = (algo.actor(batch["observations"]) - batch["actions"]).numpy()
     stage = flat["stage"][idx]
     fingers = np.r_[7:9, 16:18]  # per arm: 7 joints, then 2 fingers
-    joints = np.setdiff1d(np.arange(a_data.shape[1]), fingers)
+    joints = np.setdiff1d(np.arange(err.shape[1]), fingers)
     rows = {}
     for k in sorted(set(stage.tolist())) + ["all"]:
         m = np.ones(len(idx), bool) if k == "all" else stage == k
         if not m.any():
             continue
-        d = (a_pi - a_data).numpy()[m]
-        gap = (q_pi - q_data).numpy()[m]
+        # the runner's own diagnostics on this stage's transitions, and what only this tool adds
         rows[str(k)] = {"transitions": int(m.sum()),
-                        "action_rms": float(np.sqrt((d ** 2).mean())),
-                        "action_rms_joints": float(np.sqrt((d[:, joints] ** 2).mean())),
-                        "action_rms_fingers": float(np.sqrt((d[:, fingers] ** 2).mean())),
-                        "q_pi_minus_q_data_mean": float(gap.mean()),
-                        "policy_ranked_above_data": float((gap > 0).mean()),
-                        "q_data_mean": float(q_data.numpy()[m].mean()),
+                        **diagnostics(algo, {name: v[torch.as_tensor(m)] for name, v in batch.items()}),
+                        "action_rms_joints": float(np.sqrt((err[m][:, joints] ** 2).mean())),
+                        "action_rms_fingers": float(np.sqrt((err[m][:, fingers] ** 2).mean())),
                         "mc_return_mean": float(ret[idx][m].mean())}
     print(json.dumps({"run": args.run, "algo": cfg.cql.algo, "success": cfg.cql.success, "updates": algo.steps,
                       "by_stage_reached": rows}, indent=1))

@@ -183,8 +183,11 @@ class OfflineRunner:
         return None
 
     def _record(self, sums: dict, n: int, dt: float) -> dict:
+        """The interval's mean update statistics, plus the critic diagnostics when they are due."""
         rec = {"update": self.steps, "elapsed_s": round(self.elapsed_s, 3),
                **{k: float(v) / n for k, v in sums.items()}, "perf/updates_per_s": n / dt if dt > 0 else 0.0}
+        if self.cfg.run.diag_every and self.steps % self.cfg.run.diag_every == 0:
+            rec.update(diagnostics(self.algo, self.diag_batch))
         self.history.append(rec)
         if distributed.is_main():
             self.runlog.append(rec, step=self.steps, purge_step=self.steps, skip="update")
@@ -207,8 +210,6 @@ class OfflineRunner:
                         sums[k] = sums[k] + v if k in sums else v
                     n += 1
                     if self.steps % self.cfg.run.log_every == 0:
-                        if self.cfg.run.diag_every and self.steps % self.cfg.run.diag_every == 0:
-                            sums.update({k: v * n for k, v in diagnostics(self.algo, self.diag_batch).items()})
                         rec = self._record(sums, n, time.perf_counter() - t_log)
                         sums, n, t_log = {}, 0, time.perf_counter()
                         if progress is not None:

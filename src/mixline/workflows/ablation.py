@@ -172,12 +172,21 @@ def run_overrides(sets: list[str], task_sets: list[str], datasets: list[str], ta
         for a, algo in arms.items():
             if algo == "ppo_cql":
                 out[t, a].append(f"ppo.cql_dataset={path}")
-    for item in arm_sets:
-        arm, found, kv = item.partition(":")
-        if not found or "=" not in kv or arm.strip() not in arms:
-            raise ConfigError(f"ablation: {item!r} must be --arm-set ARM:KEY=VALUE with ARM one of {list(arms)}")
+    for arm, kvs in named_sets(arm_sets, arms, "ablation: {item!r} must be --arm-set ARM:KEY=VALUE").items():
         for t in tasks:
-            out[t, arm.strip()].append(kv)
+            out[t, arm].extend(kvs)
+    return out
+
+
+def named_sets(items, names, form: str) -> dict[str, list[str]]:
+    """{name: [KEY=VALUE, ...]} from "NAME:KEY=VALUE" items, NAME one of `names`; `form` (with
+    {item}) is the error for a malformed one."""
+    out: dict[str, list[str]] = {n: [] for n in names}
+    for item in items:
+        name, found, kv = item.partition(":")
+        if not found or "=" not in kv or name.strip() not in out:
+            raise ConfigError(form.format(item=item) + f" with the name one of {list(out)}")
+        out[name.strip()].append(kv)
     return out
 
 

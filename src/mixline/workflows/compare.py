@@ -17,7 +17,7 @@ from pathlib import Path
 
 from mixline.config import ConfigError
 from mixline.workflows._log import stderr_log
-from mixline.workflows.ablation import parse_named
+from mixline.workflows.ablation import named_sets, parse_named
 from mixline.workflows.offline import ALGOS, IMITATION
 
 EVAL_FILE = "eval.json"
@@ -54,16 +54,6 @@ def _datasets(items) -> dict[str, Path]:
     return out
 
 
-def _algo_sets(items, algos: dict) -> dict[str, list[str]]:
-    out: dict[str, list[str]] = {a: [] for a in algos}
-    for item in items:
-        name, found, kv = item.partition(":")
-        if not found or "=" not in kv or name.strip() not in algos:
-            raise ConfigError(f"compare: {item!r} must be --algo-set NAME:KEY=VALUE with NAME one of {list(algos)}")
-        out[name.strip()].append(kv)
-    return out
-
-
 def data_success(path) -> tuple[float, int]:
     """The share of the dataset's episodes that reached success, and their number."""
     import numpy as np
@@ -84,7 +74,7 @@ def compare_offline(spec: CompareSpec) -> dict:
     log = stderr_log(spec.quiet)
     datasets = _datasets(spec.datasets)
     algos = parse_named(spec.algos, ALGOS, "compare --algos")
-    per_algo = _algo_sets(spec.algo_sets, algos)
+    per_algo = named_sets(spec.algo_sets, algos, "compare: {item!r} must be --algo-set NAME:KEY=VALUE")
     if spec.seeds < 1 or spec.episodes < 1:
         raise ConfigError(f"compare: --seeds and --episodes must be >= 1, got {spec.seeds}, {spec.episodes}")
     result = {"command": spec.command, "preset": spec.preset, "eval_seed": spec.eval_seed,
