@@ -130,6 +130,35 @@ def test_offline_resume_continues_bit_for_bit(tmp_path):
     assert [h["loss/bellman"] for h in straight.history] == [h["loss/bellman"] for h in resumed.history]
 
 
+def test_cosine_actor_rate_decays_to_zero_and_resumes_on_schedule(tmp_path):
+    """cql.actor_lr_schedule=cosine: the actor's rate follows the update count from actor_lr to 0
+    at run.updates, and a run resumed half way repeats the uninterrupted one bit for bit."""
+    from mixline.train.offline import actor_lr_at, load_offline
+    path = _dataset(tmp_path / "d", episodes=2, length=10)
+    sections = {"run": {"updates": 12, "log_every": 3, "checkpoint_every": 6},
+                "cql": {"algo": "iql", "hidden": [16], "batch_size": 16, "actor_lr": 1e-3,
+                        "actor_lr_schedule": "cosine"}}
+    straight = OfflineRunner(build_offline(str(path), sections), tmp_path / "a", writer=False)
+    straight.train()
+    assert [h["lr/actor"] for h in straight.history] == [actor_lr_at(1e-3, k, 12) for k in (2, 5, 8, 11)]
+    assert actor_lr_at(1e-3, 0, 12) == 1e-3 and actor_lr_at(1e-3, 12, 12) == 0.0
+    half = OfflineRunner(build_offline(str(path), sections), tmp_path / "b", writer=False)
+
+    def interrupt(rec):  # a second Ctrl-C at update 9: the checkpoint of update 6 stands
+        if rec["update"] == 9:
+            raise KeyboardInterrupt
+
+    assert half.train(progress=interrupt) == "interrupted"
+    resumed = OfflineRunner(build_offline(str(path), sections), tmp_path / "b", writer=False)
+    resumed.load_state_dict(load_offline(tmp_path / "b"))
+    assert resumed.steps == 6
+    resumed.train()
+    sa, sb = straight.algo.actor.state_dict(), resumed.algo.actor.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    with pytest.raises(ConfigError, match="actor_lr_schedule"):
+        build_offline(str(path), {"cql": {"actor_lr_schedule": "linear"}})
+
+
 def test_offline_cli_trains_exports_and_refuses_bad_input(tmp_path, capsys):
     from mixline.cli import main
     path = _dataset(tmp_path / "d", episodes=2, length=10)
@@ -370,7 +399,7 @@ def test_iql_prefers_the_better_actions_of_imperfect_data_where_bc_copies_their_
     iql, stats = _fit_bandit("iql", awr_loss="log_prob")
     assert float((bc - best).norm()) > 0.5  # BC: the data's average action, near 0
     assert float((iql - best).norm()) < 0.25  # IQL: close to the best action in the data
-    assert {"loss/value", "iql/v_mean", "iql/weight_mean", "q/data_mean"} <= set(stats) and all(
+    assert {"loss/value", "iql/v_mean", "iql/weight_mean", "iql/weight_max", "q/data_mean"} <= set(stats) and all(
         torch.isfinite(v) for v in stats.values())
 
 

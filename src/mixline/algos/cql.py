@@ -200,6 +200,9 @@ class CQLConfig:
     # (24k updates, 256 whole-task episodes): mse 254/256, log_prob 51/256, BC 245/256
     # (docs/notebook/2026-12-18.md)
     awr_loss: Literal["log_prob", "mse"] = "mse"
+    # the actor's learning rate over the run: "constant", or "cosine" from actor_lr to 0 at
+    # run.updates (the IQL authors' schedule for the actor; the offline runner applies it)
+    actor_lr_schedule: Literal["constant", "cosine"] = "constant"
 
     def validate(self) -> None:
         require(self.num_critics >= 2, f"config key 'cql.num_critics' must be >= 2, got {self.num_critics}")
@@ -218,6 +221,8 @@ class CQLConfig:
                 f"config key 'cql.success' must be timeout or absorbing, got {self.success!r}")
         require(self.awr_loss in ("log_prob", "mse"),
                 f"config key 'cql.awr_loss' must be log_prob or mse, got {self.awr_loss!r}")
+        require(self.actor_lr_schedule in ("constant", "cosine"),
+                f"config key 'cql.actor_lr_schedule' must be constant or cosine, got {self.actor_lr_schedule!r}")
         require(self.bc_weight >= 0, f"config key 'cql.bc_weight' must be >= 0, got {self.bc_weight}")
         require(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
                 f"config key 'cql.hidden' must be a non-empty list of positive sizes, got {self.hidden}")

@@ -115,6 +115,6 @@ class IQL:
             torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
         stats = {"loss/actor": actor_loss, "loss/bellman": bellman, "loss/value": value_loss,
                  "q/data_mean": q_data[0].mean(), "q/target_mean": target.mean(), "iql/v_mean": v.mean(),
-                 "iql/advantage_mean": adv.mean(), "iql/weight_mean": weight.mean(),
+                 "iql/advantage_mean": adv.mean(), "iql/weight_mean": weight.mean(), "iql/weight_max": weight.max(),
                  "iql/weight_clipped": (weight >= cfg.max_weight).float().mean()}
         return {k: v.detach() for k, v in stats.items()}

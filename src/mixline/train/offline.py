@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -182,10 +183,20 @@ class OfflineRunner:
             return "max_minutes"
         return None
 
+    def _schedule_actor_lr(self) -> None:
+        """The actor's rate for the coming update, from the update count alone (a resumed run
+        continues the same schedule)."""
+        c = self.cfg.cql
+        if c.actor_lr_schedule == "cosine":
+            lr = actor_lr_at(c.actor_lr, self.steps, self.cfg.run.updates)
+            for group in self.algo.actor_opt.param_groups:
+                group["lr"] = lr
+
     def _record(self, sums: dict, n: int, dt: float) -> dict:
         """The interval's mean update statistics, plus the critic diagnostics when they are due."""
         rec = {"update": self.steps, "elapsed_s": round(self.elapsed_s, 3),
-               **{k: float(v) / n for k, v in sums.items()}, "perf/updates_per_s": n / dt if dt > 0 else 0.0}
+               **{k: float(v) / n for k, v in sums.items()}, "perf/updates_per_s": n / dt if dt > 0 else 0.0,
+               "lr/actor": self.algo.actor_opt.param_groups[0]["lr"]}
         if self.cfg.run.diag_every and self.steps % self.cfg.run.diag_every == 0:
             rec.update(diagnostics(self.algo, self.diag_batch))
         self.history.append(rec)
@@ -204,6 +215,7 @@ class OfflineRunner:
             try:
                 while reason is None:
                     t0 = time.perf_counter()
+                    self._schedule_actor_lr()
                     stats = self.algo.update(self.batch())
                     self.elapsed_s += time.perf_counter() - t0
                     for k, v in stats.items():
@@ -226,6 +238,11 @@ class OfflineRunner:
 
     def close(self) -> None:
         self.runlog.close()
+
+
+def actor_lr_at(base: float, step: int, total: int) -> float:
+    """Cosine decay from `base` at step 0 to 0 at `total`."""
+    return 0.5 * base * (1.0 + math.cos(math.pi * min(step, total) / total))
 
 
 def learner_device(name: str, check_available: bool = True) -> torch.device:
