@@ -155,6 +155,9 @@ def test_cosine_actor_rate_decays_to_zero_and_resumes_on_schedule(tmp_path):
     resumed.train()
     sa, sb = straight.algo.actor.state_dict(), resumed.algo.actor.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    auto = {"algo": "iql", "actor_lr_schedule": "auto"}
+    assert build_offline(str(path), {"cql": auto}).cql.actor_schedule == "cosine"
+    assert build_offline(str(path), {"cql": {**auto, "algo": "bc"}}).cql.actor_schedule == "constant"
     with pytest.raises(ConfigError, match="actor_lr_schedule"):
         build_offline(str(path), {"cql": {"actor_lr_schedule": "linear"}})
 

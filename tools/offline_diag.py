@@ -2,8 +2,9 @@
 of the dataset, per stage, the policy's deterministic action against the data's (the runner's
 `diagnostics`: action RMS, Q of the data's, the policy's and random actions, how often the policy's
 action is ranked above the data's, the success AUC), the RMS of the arm-joint and finger dims apart,
-and the Monte-Carlo discounted returns to set Q of the data's actions against. A BC run: the action
-distances only (it has no critic).
+and the Monte-Carlo discounted returns to set Q of the data's actions against; for IQL its
+advantages' spread, largest weight and the weights' effective batch fraction (ESS / n). A BC run:
+the action distances only (it has no critic).
 
     python tools/offline_diag.py OFFLINE_RUN [--dataset DIR] [--samples 4096] [--seed 0]
 """
@@ -55,6 +56,7 @@ def main() -> None:
              "actions": torch.as_tensor(flat["actions"][idx]), "success": torch.as_tensor(flat["success"][idx])}
     with torch.no_grad():
         err = (algo.actor(batch["observations"]) - batch["actions"]).numpy()
+    adv = algo.advantages(batch["observations"], batch["actions"]) if cfg.cql.algo == "iql" else None
     stage = flat["stage"][idx]
     fingers = np.r_[7:9, 16:18]  # per arm: 7 joints, then 2 fingers
     joints = np.setdiff1d(np.arange(err.shape[1]), fingers)
@@ -69,6 +71,11 @@ def main() -> None:
                         "action_rms_joints": float(np.sqrt((err[m][:, joints] ** 2).mean())),
                         "action_rms_fingers": float(np.sqrt((err[m][:, fingers] ** 2).mean())),
                         "mc_return_mean": float(ret[idx][m].mean())}
+        if adv is not None:  # IQL: how far its advantage weights shrink the batch
+            a = adv[torch.as_tensor(m)]
+            w = algo.weights(a)
+            rows[str(k)].update({"iql_advantage_std": float(a.std()), "iql_weight_max": float(w.max()),
+                                 "iql_weight_ess": float(w.sum() ** 2 / (w**2).sum() / len(w))})
     print(json.dumps({"run": args.run, "algo": cfg.cql.algo, "success": cfg.cql.success, "updates": algo.steps,
                       "by_stage_reached": rows}, indent=1))
 

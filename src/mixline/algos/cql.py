@@ -190,10 +190,13 @@ class CQLConfig:
     # γ/(1 − γ) × the task's per-step reward after success (the full task: its last stage offset)
     success: Literal["timeout", "absorbing"] = "timeout"
     max_grad_norm: float = 0.0  # 0 = no clipping
-    # IQL (algo: iql): V's expectile, the advantage weights' inverse temperature and their clip
+    # IQL (algo: iql): V's expectile, the advantage weights' inverse temperature and their clip.
+    # The clip is 10 (CORL and d3rlpy: 100): on recipe seed 3's data a few critic errors took
+    # weights to 100 and the batch's effective size to a fifth; clipped at 10 (with the cosine
+    # actor rate) IQL went from 4% to 86% there (docs/RESULTS.md, "IQL's actor rate")
     expectile: float = 0.7
     beta: float = 3.0
-    max_weight: float = 100.0
+    max_weight: float = 10.0
     # IQL's policy extraction: advantage-weighted squared error of tanh(mean) to the data actions
     # ("mse", CORL's deterministic IQL: the weighted form of the BC loss), or their advantage-weighted
     # log-likelihood under a Gaussian around tanh(mean) ("log_prob"). On recipe seed 1's chained data
@@ -201,8 +204,10 @@ class CQLConfig:
     # (docs/notebook/2026-12-18.md)
     awr_loss: Literal["log_prob", "mse"] = "mse"
     # the actor's learning rate over the run: "constant", or "cosine" from actor_lr to 0 at
-    # run.updates (the IQL authors' schedule for the actor; the offline runner applies it)
-    actor_lr_schedule: Literal["constant", "cosine"] = "constant"
+    # run.updates (the IQL authors' schedule for the actor; the offline runner applies it); "auto":
+    # cosine for iql, constant for the others. On recipe seeds 2 and 3's data IQL at a constant
+    # rate scored 16% and 4% (docs/RESULTS.md, "IQL's actor rate")
+    actor_lr_schedule: Literal["auto", "constant", "cosine"] = "auto"
 
     def validate(self) -> None:
         require(self.num_critics >= 2, f"config key 'cql.num_critics' must be >= 2, got {self.num_critics}")
@@ -221,13 +226,20 @@ class CQLConfig:
                 f"config key 'cql.success' must be timeout or absorbing, got {self.success!r}")
         require(self.awr_loss in ("log_prob", "mse"),
                 f"config key 'cql.awr_loss' must be log_prob or mse, got {self.awr_loss!r}")
-        require(self.actor_lr_schedule in ("constant", "cosine"),
-                f"config key 'cql.actor_lr_schedule' must be constant or cosine, got {self.actor_lr_schedule!r}")
+        require(self.actor_lr_schedule in ("auto", "constant", "cosine"),
+                f"config key 'cql.actor_lr_schedule' must be auto, constant or cosine, got {self.actor_lr_schedule!r}")
         require(self.bc_weight >= 0, f"config key 'cql.bc_weight' must be >= 0, got {self.bc_weight}")
         require(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
                 f"config key 'cql.hidden' must be a non-empty list of positive sizes, got {self.hidden}")
         require(all(h >= 1 for h in self.actor_hidden),
                 f"config key 'cql.actor_hidden' must be a list of positive sizes, got {self.actor_hidden}")
+
+    @property
+    def actor_schedule(self) -> str:
+        """The actor's rate schedule, "auto" resolved."""
+        if self.actor_lr_schedule == "auto":
+            return "cosine" if self.algo == "iql" else "constant"
+        return self.actor_lr_schedule
 
     @property
     def actor_layers(self) -> list[int]:

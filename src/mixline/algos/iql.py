@@ -79,6 +79,15 @@ class IQL:
         z = (actions - torch.tanh(mu)) * torch.exp(-log_std)
         return (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
+    def weights(self, adv: torch.Tensor) -> torch.Tensor:
+        """The policy extraction's weights exp(β·advantage), clipped at max_weight."""
+        return torch.exp(self.cfg.beta * adv).clamp(max=self.cfg.max_weight)
+
+    @torch.no_grad()
+    def advantages(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """min_k Q'_k(s, a) − V(s): the advantages the update weighs the data's actions by."""
+        return self.critic_target(obs, actions).min(0).values - self.value(obs)
+
     def _step(self, opt, loss, params) -> None:
         gradient_step(opt, loss, params, self.cfg.max_grad_norm)
 
@@ -104,7 +113,7 @@ class IQL:
 
         # policy: advantage-weighted regression on the dataset actions
         adv = q_target - v.detach()
-        weight = torch.exp(cfg.beta * adv).clamp(max=cfg.max_weight)
+        weight = self.weights(adv)
         if cfg.awr_loss == "mse":
             actor_loss = (weight * ((torch.tanh(self.actor._dist(obs)[0]) - act) ** 2).sum(-1)).mean()
         else:

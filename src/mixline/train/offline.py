@@ -187,7 +187,7 @@ class OfflineRunner:
         """The actor's rate for the coming update, from the update count alone (a resumed run
         continues the same schedule)."""
         c = self.cfg.cql
-        if c.actor_lr_schedule == "cosine":
+        if c.actor_schedule == "cosine":
             lr = actor_lr_at(c.actor_lr, self.steps, self.cfg.run.updates)
             for group in self.algo.actor_opt.param_groups:
                 group["lr"] = lr
