@@ -85,6 +85,9 @@ def test_bench_cql_reports_updates_and_flops(capsys):
     assert r["batch_size"] == 64 and r["num_critics"] == 2 and set(r["results"]) == {"cql", "bc"}
     cql, bc = r["results"]["cql"][0], r["results"]["bc"][0]
     assert cql["updates_per_s"] > 0 and cql["gflop_per_update"] > bc["gflop_per_update"] > 0
+    # the matmul bound: the update's own matmuls (CQL makes more than BC), a fraction of its time
+    assert cql["matmul_calls"] > bc["matmul_calls"] > 0
+    assert 0 < cql["fraction_of_matmul_bound"] < 1.5 and cql["matmul_bound_s"] > 0
 
 
 def test_bench_cql_refuses_unknown_algos(capsys):

@@ -4,8 +4,9 @@ transitions (74 observations, 18 actions), with an offline preset's network and 
 Each measurement runs `warmup` untimed updates, then updates for `seconds` wall-clock, reading no
 result on the host until the end (as the offline runner does between log intervals); repeated and
 reported as medians, at each torch thread count, with the matmul FLOPs of one update (forward and
-backward, counted by torch's FlopCounterMode) and the rate they imply, to set against the
-machine's GEMM throughput."""
+backward, counted by torch's FlopCounterMode) and the rate they imply, and the update's
+`fraction_of_matmul_bound`: its matrix multiplications at their real shapes and layouts, each
+timed alone at the same thread count (mixline.bench.matmul_bound), over its measured time."""
 from __future__ import annotations
 
 import statistics
@@ -15,6 +16,7 @@ import torch
 
 from mixline.algos.cql import make_offline_algo
 from mixline.bench.env_throughput import machine_info
+from mixline.bench.matmul_bound import matmul_bound
 from mixline.train.offline import make_offline_config
 
 OBS_DIM, ACTION_DIM = 74, 18  # coffee tasks
@@ -56,8 +58,11 @@ def time_updates(cql_cfg, threads: int, seconds: float, warmup: int, repeats: in
         float(stats[next(iter(stats))])  # wait for the last update (a device would still be busy)
         rates.append(n / (time.perf_counter() - t0))
     med = statistics.median(rates)
+    bound = matmul_bound(lambda: algo.update(batch()))  # the same update's matmuls, each timed alone
     return {"threads": threads, "updates_per_s": round(med, 2), "updates_per_s_all": [round(r, 2) for r in rates],
-            "gflop_per_update": round(gflop, 3), "gflop_per_s": round(gflop * med, 1)}
+            "gflop_per_update": round(gflop, 3), "gflop_per_s": round(gflop * med, 1),
+            "matmul_bound_s": round(bound["bound_s"], 5), "matmul_calls": bound["calls"],
+            "fraction_of_matmul_bound": round(bound["bound_s"] * med, 3)}
 
 
 def run_benchmark(preset: str, sets: list[str], threads: list[int], seconds: float, warmup: int, repeats: int,
@@ -84,6 +89,7 @@ def format_table(r: dict) -> str:
              f"{r['num_critics']} critics:"]
     for algo, rows in r["results"].items():
         lines += [f"  {algo}: {u['threads']} thread(s): {u['updates_per_s']:.1f} updates/s, "
-                  f"{u['gflop_per_update']:.2f} GFLOP (matmul) per update = {u['gflop_per_s']:.0f} GFLOP/s"
+                  f"{u['gflop_per_update']:.2f} GFLOP (matmul) per update = {u['gflop_per_s']:.0f} GFLOP/s, "
+                  f"{u['fraction_of_matmul_bound']:.2f} of its matmul bound"
                   for u in rows]
     return "\n".join(lines)
