@@ -13,7 +13,7 @@ from mixline.algos.cql import CQL, CQLConfig, TanhGaussianActor
 from mixline.config import ConfigError
 from mixline.data.dataset import load_flat, write_dataset
 from mixline.data.recorder import Episode
-from mixline.train.offline import OfflineRunner, build_offline
+from mixline.train.offline import OfflineConfig, OfflineRunner, build_offline
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -157,7 +157,14 @@ def test_cosine_actor_rate_decays_to_zero_and_resumes_on_schedule(tmp_path):
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     auto = {"algo": "iql", "actor_lr_schedule": "auto"}
     assert build_offline(str(path), {"cql": auto}).cql.actor_schedule == "cosine"
-    assert build_offline(str(path), {"cql": {**auto, "algo": "bc"}}).cql.actor_schedule == "constant"
+    bc = OfflineRunner(build_offline(str(path), {**sections, "cql": {**sections["cql"], **auto, "algo": "bc"}}),
+                       tmp_path / "bc", writer=False)
+    bc.train()  # "auto" leaves every algorithm but IQL at its constant rate
+    assert [h["lr/actor"] for h in bc.history] == [1e-3] * 4
+    # a run saved before the key existed (it learned at a constant rate) resumes at one
+    old = straight.cfg.to_dict()
+    del old["cql"]["actor_lr_schedule"]
+    assert OfflineConfig.from_dict(old).cql.actor_schedule == "constant"
     with pytest.raises(ConfigError, match="actor_lr_schedule"):
         build_offline(str(path), {"cql": {"actor_lr_schedule": "linear"}})
 

@@ -85,7 +85,8 @@ class IQL:
 
     @torch.no_grad()
     def advantages(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """min_k Q'_k(s, a) − V(s): the advantages the update weighs the data's actions by."""
+        """min_k Q'_k(s, a) − V(s) with the current networks (the update weighs the data's actions
+        by the same difference, with V before its own step)."""
         return self.critic_target(obs, actions).min(0).values - self.value(obs)
 
     def _step(self, opt, loss, params) -> None:

@@ -83,7 +83,10 @@ class OfflineConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> OfflineConfig:
-        return build_offline(d["dataset"], {k: d.get(k, {}) for k in SECTIONS}, d.get("preset", ""))
+        sections = {k: dict(d.get(k, {}) or {}) for k in SECTIONS}
+        # a run saved before the key existed learned at a constant rate: it resumes at one
+        sections["cql"].setdefault("actor_lr_schedule", "constant")
+        return build_offline(d["dataset"], sections, d.get("preset", ""))
 
 
 def build_offline(dataset: str, sections: dict, preset: str = "") -> OfflineConfig:

@@ -58,7 +58,8 @@ class RunRecipe:
     offline_sets: tuple = ()
     # offline learners of the dataset, each evaluated on the whole task: IQL (the recipe's offline-RL
     # policy; on seeds 2 and 3's data 234 and 221 of 256, on seed 1's 254/256 at its first defaults,
-    # where CQL+BC reached 38/256) and BC, the baseline it must beat. Others by name, e.g. --set offline_algos=[iql,cql,cql_bc,bc]
+    # where CQL+BC reached 38/256) and BC, the baseline it must beat. Others by name, e.g.
+    # --set offline_algos=[iql,cql,cql_bc,bc]
     offline_algos: tuple = ("iql", "bc")
     eval_episodes: int = 256
     eval_seed: int = -1  # whole-task evaluations (-1: derived from `seed`, see `seeds()`)
