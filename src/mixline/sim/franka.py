@@ -44,9 +44,13 @@ ARM_KP, ARM_KV = 400.0, 80.0
 # The finger's armature stands for the reflected inertia of the Franka Hand's screw drive, which
 # resists being backdriven; kv is the servo's critical damping at that inertia, 2 sqrt(kp (m + a)).
 # With armature 0.1 and kv 40 a finger ran at up to ~1 m/s, far faster than a screw-driven hand, and a
-# pad dragged along the table slid 3-9 mm past its stop; now it runs at most ~0.2 m/s.
-FINGER_KP, FINGER_KV = 1000.0, 200.0
-FINGER_ARMATURE = 10.0  # sqrt(kp / (m + armature)) * dt must stay well below 1: kp is explicit
+# pad dragged along the table slid 3-9 mm past its stop; now it runs at most ~0.1 m/s.
+# kp: a finger closed on the spoon handle, the thinnest grasp here (6 mm from its stop), pushes with
+# the hand's rated force; wider grasps saturate at it. With kp 1000 the spoon was squeezed with 6 N,
+# a 5 N push pulled it out of the hand, and offline policies lost it in insert (docs/physics.md).
+FINGER_ARMATURE = 10.0  # sqrt(kp / (m + armature)) * dt must stay well below 1 (0.14): kp is explicit
+FINGER_KP = FINGER_FORCE / 0.006
+FINGER_KV = 2.0 * math.sqrt(FINGER_KP * (FINGER_MASS + FINGER_ARMATURE))
 ARM_ARMATURE = 0.1  # reflected rotor inertia; keeps the stiff servos stable at 240 Hz
 
 # Joint limits. MuJoCo's default limit (time constant 0.02 s, impedance 0.9-0.95) let uniform random
