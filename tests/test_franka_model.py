@@ -130,7 +130,9 @@ def test_joint_limit_check_fails_with_mujocos_default_limits():
     m.jnt_margin[limited] = 0.0
     fingers = [m.joint(f"{a}finger_{s}").id for a in ARMS for s in ("left", "right")]
     m.dof_armature[m.jnt_dofadr[fingers]] = 0.1
-    m.actuator_biasprm[[m.actuator(f"{a}act_finger_{s}").id for a in ARMS for s in ("left", "right")], 2] = -40.0
+    servos = [m.actuator(f"{a}act_finger_{s}").id for a in ARMS for s in ("left", "right")]
+    m.actuator_gainprm[servos, 0], m.actuator_biasprm[servos, 1] = 1000.0, -1000.0  # the servo of then
+    m.actuator_biasprm[servos, 2] = -40.0
     try:
         w = worst_excess(env, steps=300, seed=0)
     finally:
