@@ -181,6 +181,9 @@ def test_compiled_step_matches_the_eager_step():
     (float rounding aside) through resets, success checks and the auto gripper."""
     kw = dict(num_envs=8, seed=3, num_threads=1, episode_length=25, gripper="auto", auto_hold=True,
               group_rewards=True)
+    import warnings
+
+    from torch._dynamo import utils as dynamo_utils
     from torch._dynamo.utils import counters
 
     from mixline.tasks.coffee import rewards
@@ -189,15 +192,20 @@ def test_compiled_step_matches_the_eager_step():
                    mixline.make_env("coffee/grasp_lift", **kw))
     graphs = counters["stats"]["unique_graphs"]
     g = torch.Generator().manual_seed(0)
+    dynamo_utils.warn_once_cache.clear()  # dynamo warns once per process: as in a fresh one
     try:
-        assert torch.equal(comp.reset(), eager.reset())
-        for _ in range(60):  # > 2 episodes: every env resets at least twice
-            a = torch.rand(8, 18, generator=g) * 2 - 1
-            (o2, r2, te2, tr2, i2), (o1, r1, te1, tr1, i1) = comp.step(a), eager.step(a)  # compiled first
-            torch.testing.assert_close(o2, o1, rtol=0, atol=1e-6)
-            torch.testing.assert_close(r2, r1, rtol=0, atol=1e-5)
-            torch.testing.assert_close(i2["group_reward"], i1["group_reward"], rtol=0, atol=1e-5)
-            assert torch.equal(te1, te2) and torch.equal(tr1, tr2) and torch.equal(i1["subgoal"], i2["subgoal"])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert torch.equal(comp.reset(), eager.reset())
+            for _ in range(60):  # > 2 episodes: every env resets at least twice
+                a = torch.rand(8, 18, generator=g) * 2 - 1
+                (o2, r2, te2, tr2, i2), (o1, r1, te1, tr1, i1) = comp.step(a), eager.step(a)  # compiled first
+                torch.testing.assert_close(o2, o1, rtol=0, atol=1e-6)
+                torch.testing.assert_close(r2, r1, rtol=0, atol=1e-5)
+                torch.testing.assert_close(i2["group_reward"], i1["group_reward"], rtol=0, atol=1e-5)
+                assert torch.equal(te1, te2) and torch.equal(tr1, tr2) and torch.equal(i1["subgoal"], i2["subgoal"])
+        # a user's run shows no warning of dynamo's about the task's code (it once warned on every run)
+        assert not [str(w.message) for w in caught if "Dynamo" in str(w.message)]
         comp.task.evaluate()  # outside BatchedEnv.step's no_grad: the same graph
         # scoring and observation in one graph, compiled once: no graph break, no recompilation per step
         assert counters["stats"]["unique_graphs"] == graphs + 1

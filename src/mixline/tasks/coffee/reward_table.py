@@ -120,7 +120,18 @@ def _bounds(cfg, terms: tuple[RewTerm, ...]) -> tuple[float, float]:
     return lo, hi
 
 
-@functools.lru_cache(maxsize=16)
+def _cached_constant(fn):
+    """`fn` memoized outside torch.compile. Inside it, dynamo traces `fn` itself and bakes its result
+    in as a constant; called through an lru_cache it would warn about the cache on every run."""
+    cached = functools.lru_cache(maxsize=64)(fn)
+
+    @functools.wraps(fn)
+    def get(*args):
+        return fn(*args) if torch.compiler.is_compiling() else cached(*args)
+    return get
+
+
+@_cached_constant
 def stage_offsets(cfg) -> tuple[float, ...]:
     """Per-step offset of stages 0..3 (3 = all done) in the full task: each stage starts where the
     previous one's best ends, plus stage_bonus, so the worst state of stage k+1 out-pays the best of
@@ -132,7 +143,7 @@ def stage_offsets(cfg) -> tuple[float, ...]:
     return tuple(off)
 
 
-@functools.lru_cache(maxsize=16)
+@_cached_constant
 def _offsets_tensor(cfg, device) -> torch.Tensor:
     return torch.tensor(stage_offsets(cfg), dtype=torch.float64, device=device)
 
@@ -143,7 +154,7 @@ class StageRewards(NamedTuple):
     total: torch.Tensor  # (N,) float64, the sum of the terms
 
 
-@functools.lru_cache(maxsize=64)
+@_cached_constant
 def _weights(cfg, names: tuple[str, ...], device) -> torch.Tensor:
     return torch.tensor([weight(cfg, n) for n in names], dtype=torch.float64, device=device)
 
