@@ -209,6 +209,8 @@ def test_compiled_step_matches_the_eager_step():
         comp.task.evaluate()  # outside BatchedEnv.step's no_grad: the same graph
         # scoring and observation in one graph, compiled once: no graph break, no recompilation per step
         assert counters["stats"]["unique_graphs"] == graphs + 1
+        # a recipe's process compiles more env configs than dynamo's default limit (8) allows
+        assert torch._dynamo.config.recompile_limit >= 64
     finally:
         eager.close()
         comp.close()

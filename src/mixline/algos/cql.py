@@ -193,7 +193,7 @@ class CQLConfig:
     # IQL (algo: iql): V's expectile, the advantage weights' inverse temperature and their clip.
     # The clip is 10 (CORL and d3rlpy: 100): on recipe seed 3's data a few critic errors took
     # weights to 100 and the batch's effective size to a fifth; clipped at 10 (with the cosine
-    # actor rate) IQL went from 4% to 86% there (docs/RESULTS.md, "IQL's actor rate")
+    # actor rate) IQL went from 4% to 86% there (docs/notebook/2026-12-21.md, "IQL's actor rate")
     expectile: float = 0.7
     beta: float = 3.0
     max_weight: float = 10.0
@@ -206,7 +206,7 @@ class CQLConfig:
     # the actor's learning rate over the run: "constant", or "cosine" from actor_lr to 0 at
     # run.updates (the IQL authors' schedule for the actor; the offline runner applies it); "auto":
     # cosine for iql, constant for the others. On recipe seeds 2 and 3's data IQL at a constant
-    # rate scored 16% and 4% (docs/RESULTS.md, "IQL's actor rate")
+    # rate scored 16% and 4% (docs/notebook/2026-12-21.md, "IQL's actor rate")
     actor_lr_schedule: Literal["auto", "constant", "cosine"] = "auto"
 
     def validate(self) -> None:

@@ -21,6 +21,7 @@ from mixline.tasks.coffee.state import CoffeeState, StateBuffers, StateReader
 ACTION_DIM = 18
 STAGES = {"grasp_lift": 0, "insert": 1, "stir": 2, "full": 0}
 NUM_STAGES = 3
+RECOMPILE_LIMIT = 64  # torch.compile: env configs of one process that each get a compiled graph
 
 
 class CoffeeTask(Task):
@@ -85,6 +86,10 @@ class CoffeeTask(Task):
             # would take their cores. Shapes are fixed (num_envs): no dynamic shapes.
             opts = {"options": {"cpp.threads": 1}} if self.device.type == "cpu" else {}
             rewards.prepare_constants(self.device)
+            # Each env config of a process compiles this code once more (a recipe builds more than
+            # ten: stages, banks, evaluations, collection); past dynamo's default limit of 8 the
+            # later envs ran eager, with a warning.
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, RECOMPILE_LIMIT)
             self._score_compiled = torch.compile(self._score, dynamic=False, **opts)
 
     def success_reward(self) -> float:
