@@ -141,6 +141,9 @@ def test_collect_command_writes_a_minari_dataset(tmp_path, capsys):
     assert rc == 0
     r = json.loads(capsys.readouterr().out)
     assert r["episodes"] == 4 and r["transitions"] == 4 * 30
+    # the JSON names what made it: the command line, the code version and the machine
+    assert r["command"].startswith("mixline collect --source expert") and "git_commit" in r["provenance"]
+    assert r["provenance"]["cpus"] >= 1
     flat = load_flat(out, obs_dim=74, action_dim=18)
     assert len(flat["actions"]) == 120 and (flat["source"] == 0).all() and flat["timeouts"].sum() == 4
     meta = dataset_meta(open_dataset(out))

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mixline.config import ConfigError
+from mixline.train.provenance import current
 from mixline.workflows._log import progress_bar
 from mixline.workflows.evaluate import check_episode_spec
 
@@ -59,6 +60,8 @@ class CollectResult:
     noise_scale: float
     total_wall_clock_s: float
     extra: dict = field(default_factory=dict)  # the rest of the collection summary
+    command: str = ""
+    provenance: dict = field(default_factory=dict)  # code, libraries and machine (train.provenance.current)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -148,4 +151,4 @@ def collect_dataset(spec: CollectSpec) -> CollectResult:
                                         "mean_length")}
     return CollectResult(dataset=str(out), dataset_id=dataset_id, **main, source=spec.source, seed=spec.seed,
                          noise_scale=spec.noise_scale, total_wall_clock_s=round(time.perf_counter() - t_start, 2),
-                         extra=summary)
+                         extra=summary, command=spec.command, provenance=current())
