@@ -30,4 +30,15 @@ lint: install
 	$(BIN)/ruff check src tests benchmarks tools
 	$(BIN)/lint-imports
 
-.PHONY: install run test lint
+# d3rlpy (the optional extra `d3rlpy`) beside mixline in .venv-d3rlpy: it pins gymnasium 1.0.0
+D3_VENV := .venv-d3rlpy
+$(D3_VENV)/bin/.installed: pyproject.toml
+	test -x $(D3_VENV)/bin/python || $(PY) -m venv $(D3_VENV)
+	$(D3_VENV)/bin/python -m pip install -q --upgrade pip
+	$(D3_VENV)/bin/python -c "import torch" 2>/dev/null || $(D3_VENV)/bin/python -m pip install -q "$(TORCH_CPU)"
+	$(D3_VENV)/bin/python -m pip install -q -e ".[d3rlpy]"
+	touch $@
+
+d3rlpy: $(D3_VENV)/bin/.installed
+
+.PHONY: install run test lint d3rlpy
