@@ -511,3 +511,43 @@ def test_offline_cli_trains_iql_and_its_policy_evaluates_like_cqls(tmp_path, cap
     full_actor = load_offline_policy(run / "checkpoints" / "latest.pt")[0]
     x = torch.randn(5, 3)
     assert torch.equal(slim_actor(x), full_actor(x)) and "value" not in slim_ckpt["algo"]
+
+
+def _narrow_policy_batch(n=128, action_dim=12, seed=0):
+    """States with one data action each (a fixed function of the state), a reward that ignores the
+    action; and a frozen narrow policy 0.3 off the data's action in every dim."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.rand(n, 3, generator=g) * 2 - 1
+    w = torch.randn(3, action_dim, generator=g)
+    act = torch.tanh(obs @ w) * 0.6
+    b = {"observations": obs, "actions": act, "rewards": torch.zeros(n), "next_observations": obs,
+         "terminals": torch.ones(n, dtype=torch.bool)}
+
+    def frozen(o, _w=w):
+        return torch.atanh(torch.tanh(o @ _w) * 0.6 + 0.3), torch.full((len(o), action_dim), math.log(0.02))
+    return b, frozen
+
+
+def test_without_importance_sampling_cql_pushes_down_a_narrow_policys_own_actions():
+    """Issue 26's diagnosis: a narrow policy's log-density is tens of nats above the uniform
+    proposal's, so in CQL(H)'s importance-sampled logsumexp its samples weigh nothing and its own
+    actions are pushed down only as far as the random actions' push generalizes; over the raw Q
+    values (importance_sample false) the term pushes them down directly, several times as far."""
+    push = {}
+    for importance_sample in (True, False):
+        torch.manual_seed(0)
+        b, frozen = _narrow_policy_batch()
+        algo = CQL(CQLConfig(hidden=(64, 64), num_actions=8, lagrange=False, min_q_weight=1.0,
+                             importance_sample=importance_sample), 3, 12)
+        algo.actor.obs_norm.update(b["observations"])
+        algo.actor._dist = frozen  # the policy stays where it is: only the critics learn
+        algo.actor_opt.step = lambda *a, **k: None
+        for _ in range(400):
+            algo.update(b)
+        with torch.no_grad():
+            q_data, q_pi = (algo.critic(b["observations"], a).min(0).values
+                            for a in (b["actions"], algo.actor(b["observations"])))
+            push[importance_sample] = (q_data - q_pi).mean().item()
+            _, logp = algo.actor.sample(b["observations"])
+        assert logp.mean().item() - 12 * math.log(0.5) > 30  # the policy's density over the proposal's
+    assert push[False] > 3 * push[True] > 0

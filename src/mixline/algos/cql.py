@@ -170,6 +170,13 @@ class CQLConfig:
     init_alpha: float = 1.0
     num_actions: int = 10  # random and policy actions each, per state, for the CQL logsumexp
     temperature: float = 1.0
+    # CQL(H)'s logsumexp over the sampled actions: importance sampled (each a_k's Q less its log
+    # density under the proposal it came from), or over the raw Q values of the sampled actions and
+    # the data's action (the CQL authors' and CORL's other branch). A policy fitted to near-deterministic
+    # data has log-densities ~50 nats above the uniform proposal's over 18 dims, so importance sampling
+    # gives its samples a weight of ~e^-50 and the term pushes down only the random actions
+    # (docs/notebook/2026-12-23.md)
+    importance_sample: bool = True
     min_q_weight: float = 1.0
     lagrange: bool = True
     target_gap: float = 5.0
@@ -370,7 +377,12 @@ class CQL:
         rand = torch.rand((bsz, n, self.action_dim), device=obs.device) * 2 - 1
         uniform_logp = torch.full((bsz, n), self.action_dim * math.log(0.5), device=obs.device)
         q_sampled = self.critic(obs, torch.cat([rand, a_nxt, a_cur], 1))  # (E, B, 3n)
-        gap = conservative_gap(q_sampled, torch.cat([uniform_logp, logp_nxt, logp_cur], 1), q_data, cfg.temperature)
+        if cfg.importance_sample:
+            gap = conservative_gap(q_sampled, torch.cat([uniform_logp, logp_nxt, logp_cur], 1), q_data,
+                                   cfg.temperature)
+        else:
+            q_all = torch.cat([q_sampled, q_data.unsqueeze(-1)], -1)  # (E, B, 3n + 1)
+            gap = conservative_gap(q_all, q_all.new_zeros(q_all.shape[1:]), q_data, cfg.temperature)
         if cfg.lagrange:
             alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)
             cql = (alpha_prime.detach() * cfg.min_q_weight * (gap - cfg.target_gap)).sum()
