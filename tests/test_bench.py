@@ -47,7 +47,8 @@ def test_bench_env_tiny_json(tmp_path, capsys):
         assert res["speedup_env_over_raw"][t] == pytest.approx(
             res["ratio_env_over_raw"][t] / res["ratio_env_over_raw"]["1"], rel=1e-9)
     assert res["speedup_env"]["1"] == res["speedup_raw"]["1"] == 1.0
-    assert {"ratio_env_over_raw", "speedup_env", "at_issue_config"} <= set(res["bars"])
+    assert {"ratio_env_over_raw", "speedup_env_over_raw", "at_issue_config"} <= set(res["bars"])
+    assert res["bars"]["speedup_env_over_raw"]["value"] == res["speedup_env_over_raw"]["2"]
     assert res["bars"]["at_issue_config"] is False  # the bars are defined at 64 envs
 
 

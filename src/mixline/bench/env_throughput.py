@@ -34,9 +34,10 @@ from mixline.config import ConfigError
 from mixline.sim.cpu import FULL_PHYSICS, WorldPool
 from mixline.train.provenance import cpu_model
 
-# Bars from the issue: at 64 envs and 2 threads, env >= 0.8 x raw, and 2-thread env >= 1.7 x 1-thread.
-RATIO_BAR = 0.8
-SPEEDUP_BAR = 1.7
+# Bars of issue 27: at 64 envs and 2 threads, env >= 0.85 x raw, and the env keeps >= 0.95 of raw
+# MuJoCo's own 1 -> 2 thread speedup (same run)
+RATIO_BAR = 0.85
+SPEEDUP_BAR = 0.95
 BAR_NUM_ENVS = 64
 BAR_THREADS = 2
 
@@ -341,11 +342,11 @@ def evaluate_bars(result: dict) -> dict:
     bars = {"at_issue_config": at_issue_config}
     if t in result["env_steps_per_s"]:
         ratio = result["ratio_env_over_raw"][t]
-        speedup = result["speedup_env"][t]
+        speedup = result["speedup_env_over_raw"][t]
         bars["ratio_env_over_raw"] = {"threads": BAR_THREADS, "value": ratio, "bar": RATIO_BAR,
                                       "pass": ratio >= RATIO_BAR}
-        bars["speedup_env"] = {"threads": BAR_THREADS, "value": speedup, "bar": SPEEDUP_BAR,
-                               "pass": speedup >= SPEEDUP_BAR}
+        bars["speedup_env_over_raw"] = {"threads": BAR_THREADS, "value": speedup, "bar": SPEEDUP_BAR,
+                                        "pass": speedup >= SPEEDUP_BAR}
     return bars
 
 
@@ -382,7 +383,8 @@ def format_table(result: dict) -> str:
     lines.append("")
     if "ratio_env_over_raw" in bars:
         note = "" if bars["at_issue_config"] else f" (bars are defined at {BAR_NUM_ENVS} envs; informational)"
-        for name, label in (("ratio_env_over_raw", "env/raw"), ("speedup_env", "env speedup 1->2 threads")):
+        for name, label in (("ratio_env_over_raw", "env/raw"),
+                            ("speedup_env_over_raw", "env's 1->2 thread speedup / raw's")):
             b = bars[name]
             lines.append(f"bar {label} >= {b['bar']}: {b['value']:.3f} -> {'PASS' if b['pass'] else 'FAIL'}{note}")
     else:
