@@ -167,6 +167,14 @@ def test_cosine_actor_rate_decays_to_zero_and_resumes_on_schedule(tmp_path):
     assert OfflineConfig.from_dict(old).cql.actor_schedule == "constant"
     with pytest.raises(ConfigError, match="actor_lr_schedule"):
         build_offline(str(path), {"cql": {"actor_lr_schedule": "linear"}})
+    # cql.bc_lr: the warm start's own rate, then the actor's
+    warm = OfflineRunner(build_offline(str(path), {**sections, "cql": {
+        "algo": "cql", "hidden": [16], "batch_size": 16, "num_actions": 2, "actor_lr": 3e-5, "bc_steps": 4,
+        "bc_lr": 1e-3}}), tmp_path / "warm", writer=False)
+    warm.train()
+    assert [h["lr/actor"] for h in warm.history] == [1e-3, 3e-5, 3e-5, 3e-5]  # updates 3 (warm), 6, 9, 12
+    with pytest.raises(ConfigError, match="bc_lr"):
+        build_offline(str(path), {"cql": {"bc_lr": -1.0}})
 
 
 def test_offline_cli_trains_exports_and_refuses_bad_input(tmp_path, capsys):

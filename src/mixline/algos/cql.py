@@ -182,6 +182,10 @@ class CQLConfig:
     target_gap: float = 5.0
     alpha_prime_lr: float = 3e-4
     bc_steps: int = 0  # actor warm start by behaviour cloning
+    # the actor's rate during the warm start (0: actor_lr). A slow actor rate for CQL's own updates
+    # (its authors' 3e-5) fits the warm start itself too loosely to pass the task
+    # (docs/notebook/2026-12-23.md); this keeps BC's rate for the warm start
+    bc_lr: float = 0.0
     # cql_bc after the warm start: actor loss (α·log π − Q)/mean|Q| + bc_weight·bc_loss (TD3+BC's
     # form). Keeps the policy on the data's actions, where narrow data leave CQL's importance-sampled
     # term blind (docs/notebook/2026-12-17-and-before.md); algo cql has no such term
@@ -226,6 +230,7 @@ class CQLConfig:
         require(0 < self.gamma <= 1, f"config key 'cql.gamma' must be in (0, 1], got {self.gamma}")
         require(0 < self.tau <= 1, f"config key 'cql.tau' must be in (0, 1], got {self.tau}")
         require(self.bc_steps >= 0, f"config key 'cql.bc_steps' must be >= 0, got {self.bc_steps}")
+        require(self.bc_lr >= 0, f"config key 'cql.bc_lr' must be >= 0, got {self.bc_lr}")
         require(0 < self.expectile < 1, f"config key 'cql.expectile' must be in (0, 1), got {self.expectile}")
         require(self.beta >= 0 and self.max_weight > 0,
                 f"config keys 'cql.beta' must be >= 0 and 'cql.max_weight' > 0, got {self.beta}, {self.max_weight}")

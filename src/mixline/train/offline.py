@@ -188,12 +188,16 @@ class OfflineRunner:
 
     def _schedule_actor_lr(self) -> None:
         """The actor's rate for the coming update, from the update count alone (a resumed run
-        continues the same schedule)."""
+        continues the same schedule): `bc_lr` during the warm start when set, then constant or cosine."""
         c = self.cfg.cql
-        if c.actor_schedule == "cosine":
+        if c.bc_lr and self.steps < c.bc_steps:
+            lr = c.bc_lr
+        elif c.actor_schedule == "cosine":
             lr = actor_lr_at(c.actor_lr, self.steps, self.cfg.run.updates)
-            for group in self.algo.actor_opt.param_groups:
-                group["lr"] = lr
+        else:
+            lr = c.actor_lr
+        for group in self.algo.actor_opt.param_groups:
+            group["lr"] = lr
 
     def _record(self, sums: dict, n: int, dt: float) -> dict:
         """The interval's mean update statistics, plus the critic diagnostics when they are due."""
