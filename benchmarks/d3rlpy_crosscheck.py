@@ -100,12 +100,14 @@ class D3rlpyActor:
 
 def evaluate(learner, meta: dict, episodes: int, seed: int) -> dict:
     """Whole-task episodes as `mixline eval` runs an offline policy of this dataset."""
+    from types import SimpleNamespace
+
     from mixline.envs.registry import make_env
     from mixline.evaluation import run_episodes, summarize
-    env_kw = {k: v for k, v in dict(meta.get("env_config", {})).items()
-              if k not in ("num_threads", "state_bank_fraction", "state_bank")}
-    env_kw.update(terminate_on_success=True, truncate_on_success=False)
-    task = meta.get("task", "coffee/full")
+    from mixline.workflows.evaluate import eval_env_config
+    task = meta.get("task", "coffee/full")  # as LoadedPolicy reads an offline checkpoint's dataset metadata
+    loaded = SimpleNamespace(task=task, env=dict(meta.get("env_config", {})), path=".", cfg=None)
+    env_kw = eval_env_config(loaded, task, {}, None)
     env = make_env(task, num_envs=min(64, episodes), seed=seed, **env_kw)
     try:
         summary = summarize(run_episodes(env, D3rlpyActor(env, learner), episodes), task.split("/")[-1])

@@ -143,12 +143,13 @@ def gradient_step(opt, loss: torch.Tensor, params, max_grad_norm: float = 0.0) -
     opt.step()
 
 
-def conservative_gap(q_sampled: torch.Tensor, log_density: torch.Tensor, q_data: torch.Tensor,
+def conservative_gap(q_sampled: torch.Tensor, log_density: torch.Tensor | None, q_data: torch.Tensor,
                      temperature: float) -> torch.Tensor:
     """CQL(H)'s importance-sampled regularizer per critic: mean over states of
     T·logsumexp_k((Q(s, a_k) - log p(a_k)) / T) - Q(s, a_data). q_sampled (E, B, K), log_density
-    (B, K) of the proposal each a_k came from, q_data (E, B) -> (E,)."""
-    lse = torch.logsumexp((q_sampled - log_density) / temperature, -1) * temperature
+    (B, K) of the proposal each a_k came from (None: no correction), q_data (E, B) -> (E,)."""
+    q = q_sampled if log_density is None else q_sampled - log_density
+    lse = torch.logsumexp(q / temperature, -1) * temperature
     return (lse - q_data).mean(-1)
 
 
@@ -173,8 +174,8 @@ class CQLConfig:
     # CQL(H)'s logsumexp over the sampled actions: importance sampled (each a_k's Q less its log
     # density under the proposal it came from), or over the raw Q values of the sampled actions and
     # the data's action (the CQL authors' and CORL's other branch). A policy fitted to near-deterministic
-    # data has log-densities ~50 nats above the uniform proposal's over 18 dims, so importance sampling
-    # gives its samples a weight of ~e^-50 and the term pushes down only the random actions
+    # data has log-densities tens of nats above the uniform proposal's (~40 in the 12-dim test), so
+    # importance sampling gives its samples almost no weight and the term pushes down only the random actions
     # (docs/notebook/2026-12-23.md)
     importance_sample: bool = True
     min_q_weight: float = 1.0
@@ -387,7 +388,7 @@ class CQL:
                                    cfg.temperature)
         else:
             q_all = torch.cat([q_sampled, q_data.unsqueeze(-1)], -1)  # (E, B, 3n + 1)
-            gap = conservative_gap(q_all, q_all.new_zeros(q_all.shape[1:]), q_data, cfg.temperature)
+            gap = conservative_gap(q_all, None, q_data, cfg.temperature)
         if cfg.lagrange:
             alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)
             cql = (alpha_prime.detach() * cfg.min_q_weight * (gap - cfg.target_gap)).sum()
