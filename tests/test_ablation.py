@@ -188,18 +188,27 @@ def test_table_tests_every_pair_of_arms_and_says_when_there_is_no_spread(tmp_pat
 def test_table_reports_how_the_constraint_behaved_in_cql_runs(tmp_path):
     import json
 
-    from mixline.report.ablation import table
+    from mixline.report.ablation import constraint_summary, table
     d = tmp_path / "ppo_cql" / "s0"
     d.mkdir(parents=True)
     rows = [{"env_steps": 100 * (i + 1), "rollout/return": 1.0, "cql/gap": g, "cql/alpha_prime": a}
             for i, (g, a) in enumerate(((-1.0, 1.0), (0.5, 0.8), (-0.5, 0.6), (0.2, 0.7)))]
     (d / "history.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
     md = table({"locomotion/ant": {"ppo_cql": [d]}}, {})
+    assert "| locomotion/ant | ppo_cql | s0 | -0.2 | -1 to 0.5 | n/a | 0.6 to 1, 0.7 at the end |" in md  # not logged
+    for r, bound in zip(rows, (0.0, 1.0, 0.25, 0.75)):
+        r["cql/bound_fraction"] = bound
+    (d / "history.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    md = table({"locomotion/ant": {"ppo_cql": [d]}}, {})
     assert "| locomotion/ant | ppo_cql | s0 | -0.2 | -1 to 0.5 | 50% | 0.6 to 1, 0.7 at the end |" in md
+    c = constraint_summary(d)
+    assert c["bound_fraction"] == 0.5 and c["alpha_prime_last"] == 0.7
+    assert c["alpha_prime_course"][0] == [100, 1.0] and c["alpha_prime_course"][-1] == [400, 0.7]
     ppo = tmp_path / "ppo" / "s0"
     ppo.mkdir(parents=True)
     (ppo / "history.jsonl").write_text(json.dumps({"env_steps": 100, "rollout/return": 1.0}))
     assert "gap" not in table({"locomotion/ant": {"ppo": [ppo]}}, {})  # no CQL term: no constraint table
+    assert constraint_summary(ppo) is None
 
 
 def test_an_unfinished_run_resumes_with_the_new_budget(tmp_path, capsys):

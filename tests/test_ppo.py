@@ -510,12 +510,14 @@ def test_cql_ppo_raises_dataset_values_over_on_policy_ones():
     cql, stats, _ = _value_gap(PPOConfig(**base, cql=True, cql_target=-100.0, cql_alpha_lr=0.05))
     assert cql > plain + 0.5, (cql, plain)
     assert "cql/gap" in stats and stats["cql/alpha_prime"] > 1.0  # the gap stayed above the target: α′ rose
+    assert stats["cql/bound_fraction"] == 1.0  # ... so the constraint bound at every step
 
 
 def test_cql_ppo_dual_lowers_alpha_prime_below_the_target_and_uses_own_rollouts(tmp_path):
     _, stats, ppo = _value_gap(PPOConfig(hidden=(16,), epochs=1, minibatches=1, cql=True, cql_target=100.0,
                                          cql_alpha_lr=0.05), updates=5)
     assert stats["cql/alpha_prime"] < 1.0  # gap far below the target: α′ decays toward 0
+    assert stats["cql/bound_fraction"] == 0.0  # and the constraint never bound
     cfg = build("toy/reach", {"run": {"num_envs": 8, "max_iterations": 3},
                               "ppo": {"hidden": [16], "horizon": 4, "epochs": 1, "minibatches": 1, "cql": True,
                                       "cql_memory": 2}})

@@ -146,3 +146,29 @@ def test_successes_only_keeps_the_successful_episodes_pairs():
     assert noisy_all[2]["expert_success"] < 1.0  # the noise makes some episodes fail
     assert 0 <= noisy_ok[2]["samples"] < noisy_all[2]["samples"]
     assert noisy_ok[2]["successes_only"] and not noisy_all[2]["successes_only"]
+
+
+def test_cql_ppo_can_take_the_demonstrations_as_d_and_keeps_them_on_resume(tmp_path):
+    """`ppo.cql_dataset: demonstrations`: D is the warm start's expert states, written once beside
+    the checkpoints, so a resumed run (no new warm start) constrains against the same states."""
+    sets = ["run.max_iterations=1", *WARM, "ppo.cql=true", "ppo.cql_dataset=demonstrations", "ppo.cql_batch=16"]
+    r = _runner(tmp_path, "demo", sets)
+    try:
+        info = r.clone_expert()
+        d = r.ppo.offline_obs
+        assert d is not None and d.shape == (info["samples"], r.env.obs_dim)
+        r.train()
+        assert {"cql/gap", "cql/alpha_prime", "cql/bound_fraction"} <= set(r.history[-1])
+        assert 0.0 <= r.history[-1]["cql/bound_fraction"] <= 1.0
+        state = r.state_dict()
+    finally:
+        r.close()
+    resumed = _runner(tmp_path, "demo", sets)
+    try:
+        assert resumed.ppo.offline_obs is None  # nothing until the checkpoint is loaded
+        resumed.load_state_dict(state)
+        assert torch.equal(resumed.ppo.offline_obs, d)
+    finally:
+        resumed.close()
+    with pytest.raises(ConfigError, match="needs a warm start"):
+        make_config("coffee/grasp_lift", "smoke", ["ppo.cql=true", "ppo.cql_dataset=demonstrations"])

@@ -7,12 +7,14 @@ auto gripper) are left out of log-probabilities, entropy, KL and the bounds loss
 
 CQL+PPO (`cql: true`, `mixline train --algo ppo_cql`): the value loss adds
 α′·max(E_{s∼ρ}[V(s)] − E_{s∼D}[V(s)] − cql_target, 0) on normalized values, ρ = the minibatch's
-on-policy states, D = states of an offline dataset (`cql_dataset`, a `mixline collect` folder) or,
-without one, of the agent's own last `cql_memory` rollouts; α′ ≥ 0 by dual ascent (it grows while
-the gap exceeds the target). Only a violation is penalised (max(·, 0)): V is fitted on ρ alone, so
-the linear Lagrangian (`cql_penalty: linear`, DESIGN.md's literal form, kept for the record) raises
-V(D) without bound when D is off-policy. With D drawn from the policy itself the gap is
-zero in expectation: α′ does not grow and only the minibatch noise of the gap is penalised.
+on-policy states, D = states of an offline dataset (`cql_dataset`, a `mixline collect` folder), of
+the warm start's expert demonstrations (`cql_dataset: demonstrations`) or, without either, of the
+agent's own last `cql_memory` rollouts; α′ ≥ 0 by dual ascent (it grows while the gap exceeds the
+target; `cql/bound_fraction`: how often the gap exceeded τ, i.e. the constraint bound). Only a
+violation is penalised (max(·, 0)): V is fitted on ρ alone, so the linear Lagrangian
+(`cql_penalty: linear`, DESIGN.md's literal form, kept for the record) raises V(D) without bound
+when D is off-policy. With D drawn from the policy itself the gap is zero in expectation: α′ does
+not grow and only the minibatch noise of the gap is penalised.
 
 Credit (`credit: per_arm`): the env reports each arm's share of the reward (info["group_reward"]),
 the critic has one value per arm, GAE runs per arm, and each arm's log-probability ratio is clipped
@@ -33,6 +35,8 @@ from mixline import distributed
 from mixline.algos.networks import ActorCritic, gaussian_entropy, gaussian_kl, gaussian_log_prob
 from mixline.algos.storage import RolloutStorage, gae
 from mixline.config import ConfigError, require
+
+DEMONSTRATIONS = "demonstrations"  # ppo.cql_dataset: D = the warm start's expert states
 
 
 @dataclass(frozen=True)
@@ -67,7 +71,7 @@ class PPOConfig:
     lr_max: float = 1e-2
     # CQL+PPO (see the module docstring)
     cql: bool = False
-    cql_dataset: str = ""
+    cql_dataset: str = ""  # "": own rollouts; DEMONSTRATIONS: the warm start's; else a dataset folder
     cql_target: float = 0.0  # τ, in normalized value units
     cql_penalty: Literal["violation", "linear"] = "violation"  # linear: DESIGN.md's literal α′·(gap − τ)
     cql_alpha_lr: float = 1e-3
@@ -205,7 +209,8 @@ class PPO:
     STATS = ("loss/policy", "loss/value", "loss/entropy", "loss/bounds", "ppo/kl", "ppo/clip_fraction")
 
     def _stat_names(self) -> tuple[str, ...]:
-        return self.STATS + ("ppo/grad_norm",) + (("cql/gap", "cql/alpha_prime") if self.cfg.cql else ())
+        return self.STATS + ("ppo/grad_norm",) + (("cql/gap", "cql/alpha_prime", "cql/bound_fraction")
+                                                  if self.cfg.cql else ())
 
     def losses(self, mb: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(loss, STATS as one tensor, CQL gap or None) of a minibatch: tensor math only, no host
@@ -270,14 +275,15 @@ class PPO:
             self.lr = adapt_lr(self.lr, float(kl), cfg)
             for g in self.optimizer.param_groups:
                 g["lr"] = self.lr
-        extra = [torch.full((), math.nan), self.log_alpha_prime.detach().exp()] if cfg.cql else []
+        nan = torch.full((), math.nan)
+        extra = [nan, self.log_alpha_prime.detach().exp(), nan] if cfg.cql else []
         if gap is not None:
             alpha_prime = self.log_alpha_prime.exp()
             shared_gap = distributed.mean_scalar(gap.detach()).to(gap.dtype) if distributed.enabled() else gap.detach()
             self.alpha_opt.zero_grad(set_to_none=True)
             (-(alpha_prime * (shared_gap - cfg.cql_target))).backward()  # dual ascent on α′
             self.alpha_opt.step()
-            extra = [gap.detach(), alpha_prime.detach()]
+            extra = [gap.detach(), alpha_prime.detach(), (gap.detach() > cfg.cql_target).float()]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         distributed.average_gradients(model.parameters())

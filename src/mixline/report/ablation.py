@@ -185,21 +185,38 @@ def _differences(runs: dict, metrics: dict, finals_of: dict) -> list[str]:
     return ["", "| task | metric | arms | difference of means | Welch's t-test |", "|---|---|---|---|---|", *rows]
 
 
+def constraint_summary(run_dir) -> dict | None:
+    """How a CQL+PPO run's conservative constraint behaved: the iteration means of the gap
+    E_ρV − E_DV the penalty acts on, the fraction of PPO minibatch steps where it exceeded τ (the
+    constraint bound), and the dual variable α′ (a few points of its course); None for other runs."""
+    x, gap = series(run_dir, "cql/gap")
+    if len(gap) == 0:
+        return None
+    _, alpha = series(run_dir, "cql/alpha_prime")
+    _, bound = series(run_dir, "cql/bound_fraction")  # older runs did not log it
+    picks = sorted({round(i) for i in np.linspace(0, len(alpha) - 1, 11)})
+    return {"gap_mean": float(gap.mean()), "gap_min": float(gap.min()), "gap_max": float(gap.max()),
+            "bound_fraction": float(bound.mean()) if len(bound) else None,
+            "alpha_prime_min": float(alpha.min()), "alpha_prime_max": float(alpha.max()),
+            "alpha_prime_last": float(alpha[-1]),
+            "alpha_prime_course": [[int(x[i]), float(alpha[i])] for i in picks]}
+
+
 def _constraint(runs: dict) -> list[str]:
-    """Per CQL+PPO run: how the conservative constraint behaved (the iteration means of the gap
-    E_ρV − E_DV that the penalty acts on, and the dual variable α′)."""
+    """Per CQL+PPO run: `constraint_summary` as a table row."""
     rows = []
     for task, algos in runs.items():
         for algo, dirs in algos.items():
             for d in dirs:
-                _, gap = series(d, "cql/gap")
-                _, alpha = series(d, "cql/alpha_prime")
-                if len(gap) == 0:
+                c = constraint_summary(d)
+                if c is None:
                     continue
-                rows.append(f"| {task} | {algo} | {Path(d).name} | {gap.mean():.3g} | "
-                            f"{gap.min():.3g} to {gap.max():.3g} | {(gap > 0).mean():.0%} | "
-                            f"{alpha.min():.2g} to {alpha.max():.2g}, {alpha[-1]:.2g} at the end |")
+                bound = "n/a" if c["bound_fraction"] is None else f"{c['bound_fraction']:.0%}"
+                rows.append(f"| {task} | {algo} | {Path(d).name} | {c['gap_mean']:.3g} | "
+                            f"{c['gap_min']:.3g} to {c['gap_max']:.3g} | {bound} | "
+                            f"{c['alpha_prime_min']:.2g} to {c['alpha_prime_max']:.2g}, "
+                            f"{c['alpha_prime_last']:.2g} at the end |")
     if not rows:
         return []
-    return ["", "| task | algo | run | mean gap E_ρV − E_DV | gap range | iterations with gap > 0 | α′ |",
+    return ["", "| task | algo | run | mean gap E_ρV − E_DV | gap range | updates where it bound (gap > τ) | α′ |",
             "|---|---|---|---|---|---|---|", *rows]

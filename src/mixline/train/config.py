@@ -12,7 +12,7 @@ from pathlib import Path
 
 import yaml
 
-from mixline.algos.ppo import PPOConfig
+from mixline.algos.ppo import DEMONSTRATIONS, PPOConfig
 from mixline.algos.wait import WaitConfig, WaitPhase
 from mixline.config import ConfigError, apply_overrides, preset_dir, require
 
@@ -136,6 +136,9 @@ def build(task: str, sections: dict, preset: str = "") -> TrainConfig:
     if plays and not cfg.ppo.actor_per_arm:
         raise ConfigError(f"wait phase(s) {plays} let a locked arm play its policy: that needs one actor per arm "
                           "(ppo.actor_per_arm=true, ppo.shared=false), or a shared actor would change it")
+    if cfg.ppo.cql and cfg.ppo.cql_dataset == DEMONSTRATIONS and not cfg.warm_start.episodes:
+        raise ConfigError("config key 'ppo.cql_dataset: demonstrations' (D = the warm start's expert states) "
+                          "needs a warm start (warm_start.episodes > 0)")
     return cfg
 
 

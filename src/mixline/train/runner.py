@@ -16,7 +16,7 @@ import torch
 
 from mixline import distributed
 from mixline.algos.networks import gaussian_log_prob
-from mixline.algos.ppo import PPO
+from mixline.algos.ppo import DEMONSTRATIONS, PPO
 from mixline.algos.storage import RolloutStorage
 from mixline.algos.wait import WaitSchedule, current_subgoal
 from mixline.train import checkpoint
@@ -24,6 +24,7 @@ from mixline.train.config import TrainConfig
 from mixline.train.runlog import RunLog, stop_on_signals
 
 NO_BEST = {"success": -1.0, "iteration": 0}  # no held-out evaluation yet
+DEMO_STATES = "cql_demonstration_states.pt"  # where a run keeps them
 
 
 def make_train_env(cfg: TrainConfig, num_envs: int | None = None, seed: int | None = None):
@@ -50,7 +51,7 @@ class OnPolicyRunner:
         # the rollout's policy and value evaluation (ppo.compile: one compiled graph for the batch)
         self._act = (torch.compile(self.model.mean_and_value, dynamic=False) if cfg.ppo.compile
                      else self.model.mean_and_value)
-        if cfg.ppo.cql and cfg.ppo.cql_dataset:  # CQL+PPO: D = the dataset's states
+        if cfg.ppo.cql and cfg.ppo.cql_dataset not in ("", DEMONSTRATIONS):  # CQL+PPO: D = the dataset's states
             from mixline.data.dataset import load_flat
             flat = load_flat(cfg.ppo.cql_dataset, obs_dim=env.obs_dim)
             self.ppo.offline_obs = torch.as_tensor(flat["observations"], device=self.device)
@@ -79,8 +80,12 @@ class OnPolicyRunner:
         from mixline.train.warm_start import DEMO_SEED_OFFSET, clone_expert
         if self.iteration:
             raise RuntimeError("the warm start comes before the first iteration")
-        self.warm_start = clone_expert(self.model, self.cfg.task, self.cfg.env, self.cfg.warm_start,
-                                       self.cfg.run.seed + DEMO_SEED_OFFSET, self.device, self.log)
+        self.warm_start, demo_obs = clone_expert(self.model, self.cfg.task, self.cfg.env, self.cfg.warm_start,
+                                                 self.cfg.run.seed + DEMO_SEED_OFFSET, self.device, self.log)
+        if self.cfg.ppo.cql and self.cfg.ppo.cql_dataset == DEMONSTRATIONS:
+            # kept beside the checkpoints (written once; a resumed run reads them back)
+            checkpoint.save_raw(self.run_dir / DEMO_STATES, {"observations": demo_obs.cpu()})
+            self.ppo.offline_obs = demo_obs
         distributed.broadcast_module(self.model)
         self.elapsed_s += self.warm_start["wall_s"]  # the stage's wall-clock includes its warm start
         if self.cfg.run.eval_every:  # what the clone alone achieves (recorded; it selects nothing)
@@ -124,6 +129,14 @@ class OnPolicyRunner:
         self.best = dict(d.get("best", NO_BEST))
         self.eval_streak = int(d.get("eval_streak", 0))
         self.warm_start = d.get("warm_start")
+        if self.cfg.ppo.cql and self.cfg.ppo.cql_dataset == DEMONSTRATIONS:
+            self.ppo.offline_obs = self._demo_states()
+
+    def _demo_states(self) -> torch.Tensor:
+        path = self.run_dir / DEMO_STATES
+        if not path.exists():
+            raise FileNotFoundError(f"CQL+PPO's D (ppo.cql_dataset: {DEMONSTRATIONS}) is missing: {path}")
+        return checkpoint.load_raw(path)["observations"].to(self.device)
 
     def save(self, name: str = "latest") -> Path | None:
         """Rank 0 writes; under torch.distributed the others' env states are not saved (a resumed

@@ -110,9 +110,11 @@ def demo_env_config(task: str, env_cfg: dict) -> dict:
     return heldout_env_config(task, env_cfg, env_cfg.get("state_bank", ""))
 
 
-def clone_expert(model, task: str, env_cfg: dict, cfg: WarmStartConfig, seed: int, device="cpu", log=None) -> dict:
+def clone_expert(model, task: str, env_cfg: dict, cfg: WarmStartConfig, seed: int, device="cpu",
+                 log=None) -> tuple[dict, torch.Tensor]:
     """The warm start of `model` for `task`: demonstrations on an env of `demo_env_config` seeded
-    with `seed`, then the actor fit. Returns what was done (recorded in the run's summary)."""
+    with `seed`, then the actor fit. Returns what was done (recorded in the run's summary) and the
+    demonstrations' observations (CQL+PPO's D with `ppo.cql_dataset: demonstrations`)."""
     from mixline.envs.registry import make_env
     if not task.startswith("coffee/"):
         from mixline.config import ConfigError
@@ -129,4 +131,4 @@ def clone_expert(model, task: str, env_cfg: dict, cfg: WarmStartConfig, seed: in
         log(f"warm start: {stats['samples']} expert samples from {stats['episodes']} episodes (noise {cfg.noise}, "
             f"expert success {stats['expert_success']:.3f}); actor MSE {stats['mse_first']:.4f} -> "
             f"{stats['mse_last']:.4f} in {stats['fit_s']} s")
-    return stats
+    return stats, obs

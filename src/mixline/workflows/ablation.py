@@ -116,7 +116,7 @@ def run_ablation(spec: AblationSpec) -> AblationResult:
 
 def runs_json(runs: dict, spec: AblationSpec) -> dict:
     """Every finished run's figures: its done.json (training) and eval.json (final evaluation)."""
-    from mixline.report.ablation import EVAL_FILE, first_reaching, heldout_curve, phase_history
+    from mixline.report.ablation import EVAL_FILE, constraint_summary, first_reaching, heldout_curve, phase_history
     from mixline.train.provenance import current
     rows = []
     for task, cells in runs.items():
@@ -134,7 +134,8 @@ def runs_json(runs: dict, spec: AblationSpec) -> dict:
                              "train_success_rolling": done.get("rolling_success"),
                              "heldout_best": done.get("heldout_best"), "warm_start": done.get("warm_start"),
                              "heldout_curve": [[int(x), float(y)] for x, y in zip(*heldout_curve(d))],
-                             "reached_90": first_reaching(d, 0.9), "phases": phase_history(d)})
+                             "reached_90": first_reaching(d, 0.9), "phases": phase_history(d),
+                             "constraint": constraint_summary(d)})
     return {"command": spec.command, "preset": spec.preset, "provenance": current(),
             "runs": rows}
 

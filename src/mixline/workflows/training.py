@@ -166,6 +166,9 @@ def train(spec: TrainSpec) -> TrainResult | str:
         init = checkpoint.load(spec.init_from, policy_ok=True)
         if init.get("task") != cfg.task:
             raise ConfigError(f"--init-from {spec.init_from} holds a {init.get('task')} policy, not {cfg.task}")
+        from mixline.algos.ppo import DEMONSTRATIONS
+        if cfg.ppo.cql and cfg.ppo.cql_dataset == DEMONSTRATIONS:
+            raise ConfigError("--init-from skips the warm start, so 'ppo.cql_dataset: demonstrations' has no D")
     runner = OnPolicyRunner(cfg, run_dir, log=log)
     if init is not None:
         runner.model.load_state_dict(init["model"])
