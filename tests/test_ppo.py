@@ -570,3 +570,26 @@ def test_fused_and_compiled_update_learns_what_the_reference_update_learns():
     assert moved > 1e-3  # the second update changed the parameters by far more than the tolerance
     for k, v in ref_stats.items():
         assert fast_stats[k] == pytest.approx(v, rel=1e-4, abs=1e-6), k
+
+
+def test_minibatches_are_the_rows_of_each_key_that_per_key_indexing_gives():
+    """The packed gather (one index per minibatch) hands the loss exactly the tensors that indexing
+    each key with the same permutation gives, epoch after epoch, bit for bit."""
+    cfg = PPOConfig(epochs=3, minibatches=4)
+    ppo = PPO(cfg.build_model(4, 2), cfg)
+    g = torch.Generator().manual_seed(3)
+    n = 40
+    widths = {"obs": 4, "actions": 2, "loss_mask": 2, "log_prob": 1, "mu": 2, "advantages": 1, "target_n": 1,
+              "old_value_n": 1}
+    data = {k: torch.randn(n, w, generator=g) for k, w in widths.items()}
+    data["rewards"] = torch.randn(n, 1, generator=g)  # not read by the loss: not gathered
+    got = list(ppo.minibatches(data, torch.Generator().manual_seed(7)))
+    ref_g = torch.Generator().manual_seed(7)
+    want = []
+    for _ in range(cfg.epochs):
+        perm = torch.randperm(n, generator=ref_g)
+        want += [{k: v[perm[s:s + 10]] for k, v in data.items() if k != "rewards"} for s in range(0, 40, 10)]
+    assert len(got) == len(want) == 12
+    for a, b in zip(got, want):
+        assert a.keys() == b.keys()
+        assert all(torch.equal(a[k], b[k]) and a[k].shape == b[k].shape for k in a)

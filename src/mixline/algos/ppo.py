@@ -185,27 +185,38 @@ class PPO:
         data["target_n"], data["old_value_n"] = vn(data["returns"]), vn(data["values"])  # clip is inf
         self._old_log_std = model.log_std.detach().clone()  # the std the rollout sampled with
         actor_weight = torch.tensor(float(train_actor), device=data["obs"].device)
-        total = data["obs"].shape[0]
-        size = max(1, total // cfg.minibatches)
         rows: list[torch.Tensor] = []  # one row of STATS per minibatch step, read once at the end
         lrs, skipped = [], 0
-        for _ in range(cfg.epochs):
-            perm = torch.randperm(total, generator=generator, device=data["obs"].device)
-            for start in range(0, size * cfg.minibatches, size):
-                mb = {k: v[perm[start:start + size]] for k, v in data.items()}
-                mb["old_log_std"], mb["actor_weight"] = self._old_log_std, actor_weight
-                if cfg.cql:
-                    mb["offline_obs"] = self._offline_states(generator)
-                row, ok = self._step(mb, adapt=train_actor)
-                rows.append(row)
-                lrs.append(self.lr)
-                skipped += not ok
+        for mb in self.minibatches(data, generator):
+            mb["old_log_std"], mb["actor_weight"] = self._old_log_std, actor_weight
+            if cfg.cql:
+                mb["offline_obs"] = self._offline_states(generator)
+            row, ok = self._step(mb, adapt=train_actor)
+            rows.append(row)
+            lrs.append(self.lr)
+            skipped += not ok
         means = torch.stack(rows).nanmean(0).tolist()  # CQL columns are NaN while D is still empty
         out = {k: v for k, v in zip(self._stat_names(), means) if not math.isnan(v)}
         out.update({"ppo/lr_mean": sum(lrs) / len(lrs), "ppo/skipped_steps": float(skipped)})  # a count
         out["lr"] = self.lr  # after the last minibatch (what the next update starts from)
         return out
 
+    def minibatches(self, data: dict[str, torch.Tensor], generator: torch.Generator):
+        """Epochs × minibatches of {key: rows} of the MINIBATCH_KEYS (a fresh permutation per
+        epoch). The keys sit side by side in one tensor, so each minibatch is one gather instead
+        of one per key; its tensors are column views of that gather."""
+        cfg = self.cfg
+        widths = {k: data[k].reshape(data[k].shape[0], -1).shape[1] for k in self.MINIBATCH_KEYS}
+        packed = torch.cat([data[k].reshape(data[k].shape[0], -1) for k in self.MINIBATCH_KEYS], 1)
+        total = packed.shape[0]
+        size = max(1, total // cfg.minibatches)
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(total, generator=generator, device=packed.device)
+            for start in range(0, size * cfg.minibatches, size):
+                cols = packed[perm[start:start + size]].split(list(widths.values()), 1)
+                yield {k: c.reshape(-1, *data[k].shape[1:]) for k, c in zip(widths, cols)}
+
+    MINIBATCH_KEYS = ("obs", "actions", "loss_mask", "log_prob", "mu", "advantages", "target_n", "old_value_n")
     STATS = ("loss/policy", "loss/value", "loss/entropy", "loss/bounds", "ppo/kl", "ppo/clip_fraction")
 
     def _stat_names(self) -> tuple[str, ...]:
