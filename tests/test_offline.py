@@ -548,7 +548,7 @@ def test_without_importance_sampling_cql_pushes_down_a_narrow_policys_own_action
         algo = CQL(CQLConfig(hidden=(64, 64), num_actions=8, lagrange=False, min_q_weight=1.0,
                              importance_sample=importance_sample), 3, 12)
         algo.actor.obs_norm.update(b["observations"])
-        algo.actor._dist = frozen  # the policy stays where it is: only the critics learn
+        algo.actor._dist = algo._dist = frozen  # the policy stays where it is: only the critics learn
         algo.actor_opt.step = lambda *a, **k: None
         for _ in range(400):
             algo.update(b)
@@ -559,3 +559,30 @@ def test_without_importance_sampling_cql_pushes_down_a_narrow_policys_own_action
             _, logp = algo.actor.sample(b["observations"])
         assert logp.mean().item() - 12 * math.log(0.5) > 30  # the policy's density over the proposal's
     assert push[False] > 3 * push[True] > 0
+
+
+@pytest.mark.parametrize("algo", ["cql", "iql"])
+def test_fused_and_compiled_offline_update_learns_what_the_reference_update_learns(algo):
+    """Adam's fused kernel and the torch.compile'd networks change speed, not learning: after 30
+    updates (the CQL ones past a 10-update warm start) the parameters match the reference path
+    (per-parameter Adam loop, eager networks) within float32 rounding, and the diagnostics too."""
+    from mixline.algos.cql import make_offline_algo
+
+    def run(**kw):
+        torch.manual_seed(0)
+        cfg = CQLConfig(**{"algo": algo, "hidden": (64, 32), "batch_size": 64, "num_actions": 3, "bc_steps": 10,
+                           "actor_lr": 1e-3, **kw})
+        learner = make_offline_algo(cfg, 3, 2)
+        batches = [_batch(64, seed=s) for s in range(30)]
+        learner.actor.obs_norm.update(torch.cat([b["observations"] for b in batches]))
+        for b in batches:
+            stats = learner.update(b)
+        return [p.detach().clone() for p in learner.parameters()], {k: float(v) for k, v in stats.items()}
+
+    ref, ref_stats = run()
+    fast, fast_stats = run(fused_optimizer=True, compile=True)
+    assert max(float((a - b).abs().max()) for a, b in zip(ref, fast)) < 1e-4
+    moved = max(float((a - b).abs().max()) for a, b in zip(ref, run(actor_lr=2e-3)[0]))
+    assert moved > 1e-3  # a different learning rate moves the parameters far more than the tolerance
+    for k, v in ref_stats.items():
+        assert fast_stats[k] == pytest.approx(v, rel=1e-3, abs=1e-5), k

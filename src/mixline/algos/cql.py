@@ -220,6 +220,9 @@ class CQLConfig:
     # cosine for iql, constant for the others. On recipe seeds 2 and 3's data IQL at a constant
     # rate scored 16% and 4% (docs/notebook/2026-12-21.md, "IQL's actor rate")
     actor_lr_schedule: Literal["auto", "constant", "cosine"] = "auto"
+    # speed (results equal within floating-point tolerance: tests/test_offline.py)
+    fused_optimizer: bool = False  # Adam's fused kernel for every network; false: PyTorch's per-parameter loop
+    compile: bool = False  # torch.compile the networks' forward and backward inside `update` (~20 s once)
 
     def validate(self) -> None:
         require(self.num_critics >= 2, f"config key 'cql.num_critics' must be >= 2, got {self.num_critics}")
@@ -259,10 +262,20 @@ class CQLConfig:
         return list(self.actor_hidden or self.hidden)
 
 
+def adam(cfg: CQLConfig, params, lr: float) -> torch.optim.Adam:
+    return torch.optim.Adam(params, lr=lr, fused=cfg.fused_optimizer or None)
+
+
+def compiled(cfg: CQLConfig, fn):
+    """`fn` (a module or a method) as `update` calls it: torch.compile'd with `cql.compile`. The
+    modules themselves stay eager (export, diagnostics and state dicts see them unchanged)."""
+    return torch.compile(fn, dynamic=False) if cfg.compile else fn
+
+
 def build_actor(cfg: CQLConfig, obs_dim: int, action_dim: int, device="cpu"):
     """(actor, its Adam) of an offline learner, on `device`."""
     actor = TanhGaussianActor(obs_dim, action_dim, cfg.actor_layers, cfg.activation).to(device)
-    return actor, torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
+    return actor, adam(cfg, actor.parameters(), cfg.actor_lr)
 
 
 def build_critics(cfg: CQLConfig, obs_dim: int, action_dim: int, obs_norm: RunningNorm):
@@ -271,7 +284,7 @@ def build_critics(cfg: CQLConfig, obs_dim: int, action_dim: int, obs_norm: Runni
                        cfg.num_critics).to(obs_norm.mean.device)
     target = copy.deepcopy(critic).requires_grad_(False)
     target.obs_norm = obs_norm  # one normalizer for all networks
-    return critic, target, torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
+    return critic, target, adam(cfg, critic.parameters(), cfg.critic_lr)
 
 
 class CQL:
@@ -281,14 +294,16 @@ class CQL:
     def __init__(self, cfg: CQLConfig, obs_dim: int, action_dim: int, device="cpu"):
         self.cfg, self.action_dim = cfg, action_dim
         self.actor, self.actor_opt = build_actor(cfg, obs_dim, action_dim, device)
+        self._dist = compiled(cfg, self.actor._dist)
         self.steps = 0
         if cfg.algo == "bc":
             return
         self.critic, self.critic_target, self.critic_opt = build_critics(cfg, obs_dim, action_dim, self.actor.obs_norm)
+        self._q, self._q_target = compiled(cfg, self.critic), compiled(cfg, self.critic_target)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=device, requires_grad=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.alpha_opt = adam(cfg, [self.log_alpha], cfg.alpha_lr)
         self.log_alpha_prime = torch.zeros((), device=device, requires_grad=True)
-        self.alpha_prime_opt = torch.optim.Adam([self.log_alpha_prime], lr=cfg.alpha_prime_lr)
+        self.alpha_prime_opt = adam(cfg, [self.log_alpha_prime], cfg.alpha_prime_lr)
 
     # -- state ------------------------------------------------------------------------------
     def modules(self) -> dict:
@@ -320,7 +335,7 @@ class CQL:
         """Deterministic behaviour cloning: squared error of tanh(mean) to the dataset actions, per
         action dim. (The squashed log-likelihood is dominated by actions at the ±1 limits, whose
         pre-tanh values atanh(±1 ∓ ε) are outliers: it fits them and nothing else.)"""
-        mu = dist[0] if dist is not None else self.actor._dist(obs)[0]
+        mu = dist[0] if dist is not None else self._dist(obs)[0]
         return ((torch.tanh(mu) - actions) ** 2).sum(-1).mean()
 
     def spread_loss(self, obs: torch.Tensor, actions: torch.Tensor, dist=None) -> torch.Tensor:
@@ -351,12 +366,12 @@ class CQL:
         n, bsz = cfg.num_actions, obs.shape[0]
 
         # actor and temperature: one actor pass at s serves the sample and the BC terms
-        dist = self.actor._dist(obs)
+        dist = self._dist(obs)
         pi, logp = self.actor.sample(obs, dist=dist)
         if self.steps <= cfg.bc_steps:
             actor_loss = self.bc_loss(obs, act, dist) + self.spread_loss(obs, act, dist)
         else:
-            q_pi = self.critic(obs, pi).min(0).values
+            q_pi = self._q(obs, pi).min(0).values
             actor_loss = (alpha * logp - q_pi).mean() / q_pi.abs().mean().detach().clamp_min(1e-3)
             if cfg.algo == "cql_bc":
                 actor_loss = actor_loss + cfg.bc_weight * self.bc_loss(obs, act, dist)
@@ -367,22 +382,23 @@ class CQL:
 
         # critics: Bellman error; a sampled backup a' comes from the same pass at s' as the CQL actions
         with torch.no_grad():
-            a_cur, logp_cur = self.actor.sample(obs, n)
+            a_cur, logp_cur = self.actor.sample(obs, n, dist=self._dist(obs))  # the actor after its step
             sampled = cfg.backup == "sample"
-            a_nxt, logp_nxt = self.actor.sample(nxt, n + sampled)
+            dist_nxt = self._dist(nxt)
+            a_nxt, logp_nxt = self.actor.sample(nxt, n + sampled, dist=dist_nxt)
             if sampled:
                 a2, a_nxt, logp_nxt = a_nxt[:, 0], a_nxt[:, 1:], logp_nxt[:, 1:]
             else:
-                a2 = self.actor(nxt)
-            q_next = self.critic_target(nxt, a2).min(0).values
+                a2 = torch.tanh(dist_nxt[0])  # π's deterministic action
+            q_next = self._q_target(nxt, a2).min(0).values
             target = reward + cfg.gamma * (1.0 - b["terminals"].float()) * q_next
-        q_data = self.critic(obs, act)  # (E, B)
+        q_data = self._q(obs, act)  # (E, B)
         bellman = 0.5 * ((q_data - target) ** 2).mean(1).sum()
 
         # CQL(H) gap, importance sampled: all 3n sampled actions of every state in one call
         rand = torch.rand((bsz, n, self.action_dim), device=obs.device) * 2 - 1
         uniform_logp = torch.full((bsz, n), self.action_dim * math.log(0.5), device=obs.device)
-        q_sampled = self.critic(obs, torch.cat([rand, a_nxt, a_cur], 1))  # (E, B, 3n)
+        q_sampled = self._q(obs, torch.cat([rand, a_nxt, a_cur], 1))  # (E, B, 3n)
         if cfg.importance_sample:
             gap = conservative_gap(q_sampled, torch.cat([uniform_logp, logp_nxt, logp_cur], 1), q_data,
                                    cfg.temperature)

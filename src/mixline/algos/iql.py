@@ -20,7 +20,7 @@ import math
 
 import torch
 
-from mixline.algos.cql import CQLConfig, build_actor, build_critics, gradient_step
+from mixline.algos.cql import CQLConfig, adam, build_actor, build_critics, compiled, gradient_step
 from mixline.algos.networks import mlp
 from mixline.algos.normalizer import RunningNorm
 
@@ -50,7 +50,10 @@ class IQL:
         self.actor, self.actor_opt = build_actor(cfg, obs_dim, action_dim, device)
         self.critic, self.critic_target, self.critic_opt = build_critics(cfg, obs_dim, action_dim, self.actor.obs_norm)
         self.value = ValueNet(obs_dim, list(cfg.hidden), cfg.activation, self.actor.obs_norm).to(device)
-        self.value_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.critic_lr)
+        self.value_opt = adam(cfg, self.value.parameters(), cfg.critic_lr)
+        # what `update` calls (torch.compile'd with cql.compile; the modules stay eager)
+        self._dist, self._value = compiled(cfg, self.actor._dist), compiled(cfg, self.value)
+        self._q, self._q_target = compiled(cfg, self.critic), compiled(cfg, self.critic_target)
         self.steps = 0
 
     # -- state ------------------------------------------------------------------------------
@@ -73,9 +76,10 @@ class IQL:
         return [t for m in mods for t in list(m.parameters()) + list(m.buffers())]
 
     # -- losses -----------------------------------------------------------------------------
-    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """log N(actions; tanh(mean(obs)), std(obs)) summed over action dims."""
-        mu, log_std = self.actor._dist(obs)
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor, dist=None) -> torch.Tensor:
+        """log N(actions; tanh(mean(obs)), std(obs)) summed over action dims; `dist`: (mean, log_std)
+        of `obs` when already computed."""
+        mu, log_std = dist if dist is not None else self.actor._dist(obs)
         z = (actions - torch.tanh(mu)) * torch.exp(-log_std)
         return (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
@@ -98,17 +102,17 @@ class IQL:
         obs, act, nxt = b["observations"], b["actions"], b["next_observations"]
         reward = b["rewards"] * cfg.reward_scale
         with torch.no_grad():
-            q_target = self.critic_target(obs, act).min(0).values  # (B,)
+            q_target = self._q_target(obs, act).min(0).values  # (B,)
 
         # value: the τ-expectile of the target critics at the data's actions
-        v = self.value(obs)
+        v = self._value(obs)
         value_loss = expectile_loss(q_target - v, cfg.expectile)
         self._step(self.value_opt, value_loss, self.value.parameters())
 
         # critics: one-step backup through V(s'), never through an action the data do not hold
         with torch.no_grad():
-            target = reward + cfg.gamma * (1.0 - b["terminals"].float()) * self.value(nxt)
-        q_data = self.critic(obs, act)  # (E, B)
+            target = reward + cfg.gamma * (1.0 - b["terminals"].float()) * self._value(nxt)
+        q_data = self._q(obs, act)  # (E, B)
         bellman = 0.5 * ((q_data - target) ** 2).mean(1).sum()
         self._step(self.critic_opt, bellman, self.critic.parameters())
 
@@ -116,9 +120,9 @@ class IQL:
         adv = q_target - v.detach()
         weight = self.weights(adv)
         if cfg.awr_loss == "mse":
-            actor_loss = (weight * ((torch.tanh(self.actor._dist(obs)[0]) - act) ** 2).sum(-1)).mean()
+            actor_loss = (weight * ((torch.tanh(self._dist(obs)[0]) - act) ** 2).sum(-1)).mean()
         else:
-            actor_loss = -(weight * self.log_prob(obs, act)).mean()
+            actor_loss = -(weight * self.log_prob(obs, act, self._dist(obs))).mean()
         self._step(self.actor_opt, actor_loss, self.actor.parameters())
 
         with torch.no_grad():
