@@ -305,6 +305,29 @@ def test_warm_start_fits_mean_and_spread_and_holds_alpha():
     assert algo.log_alpha.item() != alpha0
 
 
+def test_warm_start_spread_on_the_head_leaves_the_trunk_to_the_mean():
+    """cql.warm_start_spread: head: the same (mean, log-std), but the spread's likelihood reaches only
+    the log-std's output columns; shared, it trains the trunk the mean's fit needs too."""
+    from mixline.config import ConfigError
+    torch.manual_seed(0)
+    b = _batch()
+    actor = TanhGaussianActor(3, 2, [16, 16], "elu")
+    for head_only in (False, True):
+        mu, log_std = actor._dist(b["observations"], std_head_only=head_only)
+        ref_mu, ref_log_std = actor._dist(b["observations"])
+        assert torch.allclose(mu, ref_mu, atol=1e-6) and torch.allclose(log_std, ref_log_std, atol=1e-6)
+        actor.zero_grad()
+        u = torch.atanh(b["actions"].clamp(-0.999, 0.999))
+        (-(-(u - mu.detach()) ** 2 / (2 * log_std.exp() ** 2) - log_std).sum()).backward()  # a spread NLL
+        trunk = [torch.zeros(1) if p.grad is None else p.grad for p in actor.net[:-1].parameters()]
+        last_w, last_b = actor.net[-1].weight.grad, actor.net[-1].bias.grad
+        assert last_w[2:].abs().sum() > 0 and last_w[:2].abs().sum() == 0 and last_b[:2].abs().sum() == 0
+        assert all(g.abs().sum() > 0 for g in trunk) != head_only  # head only: no trunk gradient at all
+        assert any(g.abs().sum() > 0 for g in trunk) != head_only
+    with pytest.raises(ConfigError, match="cql.warm_start_spread"):
+        CQLConfig(warm_start_spread="trunk").validate()
+
+
 @pytest.mark.parametrize("backup", ["sample", "mean"])
 def test_both_backups_train_and_a_bad_one_is_refused(backup):
     from mixline.config import ConfigError

@@ -49,8 +49,15 @@ class TanhGaussianActor(nn.Module):
         self.obs_norm = RunningNorm(obs_dim, clip=obs_clip)
         self.net = mlp([obs_dim, *hidden], activation, 2 * action_dim)
 
-    def _dist(self, obs):
-        mu, log_std = self.net(self.obs_norm(obs)).chunk(2, -1)
+    def _dist(self, obs, std_head_only: bool = False):
+        """(mean, log-std) of raw observations; `std_head_only`: the log-std from the trunk's
+        features detached, so a loss on it trains the log-std's output columns alone."""
+        if not std_head_only:
+            mu, log_std = self.net(self.obs_norm(obs)).chunk(2, -1)
+            return mu, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        h, last, a = self.net[:-1](self.obs_norm(obs)), self.net[-1], self.action_dim
+        mu = nn.functional.linear(h, last.weight[:a], last.bias[:a])
+        log_std = nn.functional.linear(h.detach(), last.weight[a:], last.bias[a:])
         return mu, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -187,6 +194,12 @@ class CQLConfig:
     # (its authors' 3e-5) fits the warm start itself too loosely to pass the task
     # (docs/notebook/2026-12-23.md); this keeps BC's rate for the warm start
     bc_lr: float = 0.0
+    # what the warm start's spread likelihood trains: "shared" (the whole actor, as the mean's fit
+    # does) or "head" (the log-std's output columns only). Shared, the likelihood of near-deterministic
+    # data pulls the trunk too: on recipe seed 2's chained data the warm start's actions stayed
+    # 0.11-0.14 RMS from the data's where BC alone reaches 0.06 by 2k updates and 0.04 by 12k
+    # (docs/notebook/2026-12-23.md)
+    warm_start_spread: Literal["shared", "head"] = "shared"
     # cql_bc after the warm start: actor loss (α·log π − Q)/mean|Q| + bc_weight·bc_loss (TD3+BC's
     # form). Keeps the policy on the data's actions, where narrow data leave CQL's importance-sampled
     # term blind (docs/notebook/2026-12-17-and-before.md); algo cql has no such term
@@ -235,6 +248,8 @@ class CQLConfig:
         require(0 < self.tau <= 1, f"config key 'cql.tau' must be in (0, 1], got {self.tau}")
         require(self.bc_steps >= 0, f"config key 'cql.bc_steps' must be >= 0, got {self.bc_steps}")
         require(self.bc_lr >= 0, f"config key 'cql.bc_lr' must be >= 0, got {self.bc_lr}")
+        require(self.warm_start_spread in ("shared", "head"),
+                f"config key 'cql.warm_start_spread' must be shared or head, got {self.warm_start_spread!r}")
         require(0 < self.expectile < 1, f"config key 'cql.expectile' must be in (0, 1), got {self.expectile}")
         require(self.beta >= 0 and self.max_weight > 0,
                 f"config keys 'cql.beta' must be >= 0 and 'cql.max_weight' > 0, got {self.beta}, {self.max_weight}")
@@ -366,9 +381,10 @@ class CQL:
         n, bsz = cfg.num_actions, obs.shape[0]
 
         # actor and temperature: one actor pass at s serves the sample and the BC terms
-        dist = self._dist(obs)
+        warm = self.steps <= cfg.bc_steps
+        dist = self._dist(obs, std_head_only=True) if warm and cfg.warm_start_spread == "head" else self._dist(obs)
         pi, logp = self.actor.sample(obs, dist=dist)
-        if self.steps <= cfg.bc_steps:
+        if warm:
             actor_loss = self.bc_loss(obs, act, dist) + self.spread_loss(obs, act, dist)
         else:
             q_pi = self._q(obs, pi).min(0).values
