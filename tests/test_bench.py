@@ -91,6 +91,16 @@ def test_bench_cql_reports_updates_and_flops(capsys):
     assert 0 < cql["fraction_of_matmul_bound"] < 1.5 and cql["matmul_bound_s"] > 0
 
 
+def test_bench_cql_times_a_variant_against_the_base_interleaved(capsys):
+    assert main(["bench", "cql", "--preset", "smoke", "--threads", "1", "--seconds", "0.1", "--repeats", "2",
+                 "--warmup", "1", "--algos", "iql", "--against", "cql.fused_optimizer=true", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["against"] == ["cql.fused_optimizer=true"] and set(r["results"]) == {"iql"}
+    row = r["results"]["iql"][0]
+    assert row["rounds"] == 2 and len(row["updates_per_s_all"]) == len(row["against_updates_per_s_all"]) == 2
+    assert row["updates_per_s"] > 0 and row["against_updates_per_s"] > 0 and row["ratio"] > 0
+
+
 def test_bench_cql_refuses_unknown_algos(capsys):
     assert main(["bench", "cql", "--algos", "sac"]) == 2
     assert "--algos takes cql, cql_bc, iql and/or bc" in capsys.readouterr().err

@@ -31,8 +31,8 @@ def synthetic_data(size: int, seed: int) -> dict[str, torch.Tensor]:
             "terminals": torch.rand(size, generator=g) < 0.01}
 
 
-def time_updates(cql_cfg, threads: int, seconds: float, warmup: int, repeats: int, seed: int = 0) -> dict:
-    torch.set_num_threads(threads)
+def _learner(cql_cfg, seed: int):
+    """(learner, a function drawing its next synthetic batch), both seeded."""
     torch.manual_seed(seed)
     data = synthetic_data(16 * cql_cfg.batch_size, seed)
     algo = make_offline_algo(cql_cfg, OBS_DIM, ACTION_DIM)
@@ -42,27 +42,80 @@ def time_updates(cql_cfg, threads: int, seconds: float, warmup: int, repeats: in
     def batch():
         idx = torch.randint(len(data["actions"]), (cql_cfg.batch_size,), generator=g)
         return {k: v[idx] for k, v in data.items()}
+    return algo, batch
 
+
+def _rate(algo, batch, seconds: float) -> float:
+    """Updates/s over `seconds` of updates, reading one result on the host at the end."""
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        stats = algo.update(batch())
+        n += 1
+    float(stats[next(iter(stats))])  # wait for the last update (a device would still be busy)
+    return n / (time.perf_counter() - t0)
+
+
+def time_against(cfg_a, cfg_b, threads: int, seconds: float, warmup: int, rounds: int, seed: int = 0) -> dict:
+    """Two configurations of one learner timed in the same process, interleaved: `rounds` of
+    `seconds` each, the order alternating per round, so the machine's drift hits both alike.
+    `ratio`: the median over rounds of b's rate over a's in the same round."""
+    torch.set_num_threads(threads)
+    arms = [_learner(cfg, seed) for cfg in (cfg_a, cfg_b)]
+    for algo, batch in arms:
+        for _ in range(warmup):  # compilation, if any, happens here
+            algo.update(batch())
+    rates: list[list[float]] = [[], []]
+    for r in range(rounds):
+        for k in ((0, 1) if r % 2 == 0 else (1, 0)):
+            rates[k].append(_rate(*arms[k], seconds))
+    return {"threads": threads, "rounds": rounds, "seconds": seconds,
+            "updates_per_s": round(statistics.median(rates[0]), 2),
+            "against_updates_per_s": round(statistics.median(rates[1]), 2),
+            "ratio": round(statistics.median(b / a for a, b in zip(*rates)), 3),
+            "updates_per_s_all": [round(x, 2) for x in rates[0]],
+            "against_updates_per_s_all": [round(x, 2) for x in rates[1]]}
+
+
+def time_updates(cql_cfg, threads: int, seconds: float, warmup: int, repeats: int, seed: int = 0) -> dict:
+    torch.set_num_threads(threads)
+    algo, batch = _learner(cql_cfg, seed)
     for _ in range(warmup):
         algo.update(batch())
     from torch.utils.flop_counter import FlopCounterMode
     with FlopCounterMode(display=False) as counter:  # matmul FLOPs of one update, forward and backward
         algo.update(batch())
     gflop = counter.get_total_flops() / 1e9
-    rates = []
-    for _ in range(repeats):
-        n, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            stats = algo.update(batch())
-            n += 1
-        float(stats[next(iter(stats))])  # wait for the last update (a device would still be busy)
-        rates.append(n / (time.perf_counter() - t0))
+    rates = [_rate(algo, batch, seconds) for _ in range(repeats)]
     med = statistics.median(rates)
     bound = matmul_bound(lambda: algo.update(batch()))  # the same update's matmuls, each timed alone
     return {"threads": threads, "updates_per_s": round(med, 2), "updates_per_s_all": [round(r, 2) for r in rates],
             "gflop_per_update": round(gflop, 3), "gflop_per_s": round(gflop * med, 1),
             "matmul_bound_s": round(bound["bound_s"], 5), "matmul_calls": bound["calls"],
             "fraction_of_matmul_bound": round(bound["bound_s"] * med, 3)}
+
+
+def run_against(preset: str, sets: list[str], against: list[str], threads: list[int], seconds: float, warmup: int,
+                rounds: int, algos=("cql", "bc"), log=None) -> dict:
+    """Each algo at `sets` (a) against `sets` + `against` (b), interleaved in this process."""
+    out = {"preset": preset, "sets": sets, "against": against, "machine": machine_info(), "results": {}}
+    for algo in algos:
+        cfg_a, cfg_b = (make_offline_config("synthetic", preset, [*sets, *extra, f"cql.algo={algo}"]).cql
+                        for extra in ([], against))
+        out["results"][algo] = []
+        for t in threads:
+            if log:
+                log(f"{algo} updates, {t} thread(s): {sets or 'the preset'} against + {against}, interleaved")
+            out["results"][algo].append(time_against(cfg_a, cfg_b, t, seconds, warmup, rounds))
+    return out
+
+
+def format_against(r: dict) -> str:
+    lines = [f"offline updates/s, preset {r['preset']} {r['sets']} against + {r['against']} (interleaved):"]
+    for algo, rows in r["results"].items():
+        lines += [f"  {algo}: {u['threads']} thread(s): {u['updates_per_s']:.1f} against "
+                  f"{u['against_updates_per_s']:.1f} updates/s, ratio {u['ratio']:.3f} (median of {u['rounds']} rounds)"
+                  for u in rows]
+    return "\n".join(lines)
 
 
 def run_benchmark(preset: str, sets: list[str], threads: list[int], seconds: float, warmup: int, repeats: int,

@@ -84,6 +84,9 @@ def add_parser(subparsers) -> None:
     c.add_argument("--warmup", type=int, default=5, help="untimed updates first")
     c.add_argument("--repeats", type=int, default=3)
     c.add_argument("--algos", default="cql,bc", help="comma-separated: cql, iql, bc")
+    c.add_argument("--against", action="append", default=[], metavar="cql.KEY=VALUE",
+                   help="time the --set configuration against it plus these overrides, interleaved in one process "
+                        "(--repeats rounds of --seconds each), and report their ratio")
     c.add_argument("--json", action="store_true")
     c.add_argument("--out", default=None)
     c.add_argument("--quiet", action="store_true")
@@ -174,8 +177,12 @@ def _run_cql(args, log) -> int:
         raise ConfigError(f"--algos takes cql, cql_bc, iql and/or bc, got {args.algos!r}")
     if args.seconds <= 0 or args.repeats < 1 or args.warmup < 0 or any(t < 1 for t in args.threads):
         raise ConfigError("--seconds must be > 0, --repeats and --threads >= 1, --warmup >= 0")
-    from mixline.bench.cql_update import format_table, run_benchmark
+    from mixline.bench.cql_update import format_against, format_table, run_against, run_benchmark
 
+    if args.against:
+        r = run_against(args.preset, args.sets, args.against, args.threads, args.seconds, args.warmup, args.repeats,
+                        algos, log)
+        return _emit(args, r, format_against(r))
     r = run_benchmark(args.preset, args.sets, args.threads, args.seconds, args.warmup, args.repeats, algos, log)
     return _emit(args, r, format_table(r))
 
