@@ -513,6 +513,19 @@ def test_cql_ppo_raises_dataset_values_over_on_policy_ones():
     assert stats["cql/bound_fraction"] == 1.0  # ... so the constraint bound at every step
 
 
+def test_cql_ppo_with_the_compiled_loss_learns_what_the_eager_one_learns():
+    """ppo.compile with CQL+PPO (the cpu preset's combination): the dual step on α′ comes after the
+    loss's backward, which a compiled graph may compute from log α′ itself (stepping α′ first made
+    the backward fail on a tensor modified in place)."""
+    base = dict(hidden=(16,), epochs=2, minibatches=2, lr=1e-3, lr_schedule="fixed", cql=True, cql_target=-100.0,
+                cql_alpha_lr=0.05)
+    eager, eager_stats, _ = _value_gap(PPOConfig(**base), updates=3)
+    fast, fast_stats, _ = _value_gap(PPOConfig(**base, compile=True), updates=3)
+    assert fast == pytest.approx(eager, rel=1e-4, abs=1e-5)
+    assert fast_stats["cql/alpha_prime"] == pytest.approx(eager_stats["cql/alpha_prime"], rel=1e-5)
+    assert eager_stats["cql/alpha_prime"] > 1.0  # the constraint bound: α′ moved
+
+
 def test_cql_ppo_dual_lowers_alpha_prime_below_the_target_and_uses_own_rollouts(tmp_path):
     _, stats, ppo = _value_gap(PPOConfig(hidden=(16,), epochs=1, minibatches=1, cql=True, cql_target=100.0,
                                          cql_alpha_lr=0.05), updates=5)

@@ -261,6 +261,13 @@ class PPO:
         stats = torch.stack([surrogate, v_loss, entropy, bounds, kl, clip_frac]).detach()
         return loss, stats, gap
 
+    def _dual_ascent(self, gap: torch.Tensor) -> None:
+        """One Adam step on log α′ that raises α′ while the gap exceeds τ and lowers it below."""
+        shared_gap = distributed.mean_scalar(gap).to(gap.dtype) if distributed.enabled() else gap
+        self.alpha_opt.zero_grad(set_to_none=True)
+        (-(self.log_alpha_prime.exp() * (shared_gap - self.cfg.cql_target))).backward()
+        self.alpha_opt.step()
+
     def _frozen_params(self, frozen: list[list[int]]):
         """(actor parameters of the frozen arms, their log-std columns) or None; `frozen`: each
         locked arm's action columns. Only per-arm actors can be frozen whole (`ppo.actor_per_arm`;
@@ -289,14 +296,11 @@ class PPO:
         nan = torch.full((), math.nan)
         extra = [nan, self.log_alpha_prime.detach().exp(), nan] if cfg.cql else []
         if gap is not None:
-            alpha_prime = self.log_alpha_prime.exp()
-            shared_gap = distributed.mean_scalar(gap.detach()).to(gap.dtype) if distributed.enabled() else gap.detach()
-            self.alpha_opt.zero_grad(set_to_none=True)
-            (-(alpha_prime * (shared_gap - cfg.cql_target))).backward()  # dual ascent on α′
-            self.alpha_opt.step()
-            extra = [gap.detach(), alpha_prime.detach(), (gap.detach() > cfg.cql_target).float()]
+            extra = [gap.detach(), self.log_alpha_prime.detach().exp(), (gap.detach() > cfg.cql_target).float()]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if gap is not None:  # after the backward: a compiled loss may read log α′ again there
+            self._dual_ascent(gap.detach())
         distributed.average_gradients(model.parameters())
         grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm, foreach=True)
         applied = bool(torch.isfinite(loss) & torch.isfinite(grad_norm))
