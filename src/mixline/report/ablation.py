@@ -189,10 +189,10 @@ def constraint_summary(run_dir) -> dict | None:
     """How a CQL+PPO run's conservative constraint behaved: the iteration means of the gap
     E_ρV − E_DV the penalty acts on, the fraction of PPO minibatch steps where it exceeded τ (the
     constraint bound), and the dual variable α′ (a few points of its course); None for other runs."""
-    x, gap = series(run_dir, "cql/gap")
+    _, gap = series(run_dir, "cql/gap")  # logged once D holds states; α′ from the first iteration
     if len(gap) == 0:
         return None
-    _, alpha = series(run_dir, "cql/alpha_prime")
+    x, alpha = series(run_dir, "cql/alpha_prime")
     _, bound = series(run_dir, "cql/bound_fraction")  # older runs did not log it
     picks = sorted({round(i) for i in np.linspace(0, len(alpha) - 1, 11)})
     return {"gap_mean": float(gap.mean()), "gap_min": float(gap.min()), "gap_max": float(gap.max()),
