@@ -29,7 +29,11 @@ tasks:
     # 3.9M (seed 1); cloning alone gives 58/64 and PPO from it 64/64 after 100 iterations
     # (docs/notebook/2026-12-18.md).
     run: {eval_every: 100, eval_episodes: 64, eval_target: 0.95, eval_consecutive: 2}
-    ppo: {credit: per_arm, lr_schedule: adaptive, lr: 1.0e-4}
+    # CQL+PPO (--algo ppo_cql; PPO ignores these keys): D = the warm start's expert states, τ = −0.25.
+    # At τ = 0 the gap E_ρV − E_DV averaged −0.13 (−0.51 to +0.17) over 250 iterations, the constraint
+    # bound in 14% of minibatch steps and α′ fell from 1.36 to 0.12 (seed 100; docs/results/cqlppo-gap/):
+    # a target below the natural gap keeps it binding (docs/notebook/2026-12-23.md).
+    ppo: {credit: per_arm, lr_schedule: adaptive, lr: 1.0e-4, cql_dataset: demonstrations, cql_target: -0.25}
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true, state_bank_fraction: 0.5}
     wait: {phases: []}
     # The critic learns alone for the first 30 iterations, and the learning rate follows the KL
