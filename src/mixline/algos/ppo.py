@@ -293,10 +293,11 @@ class PPO:
             self.lr = adapt_lr(self.lr, float(kl), cfg)
             for g in self.optimizer.param_groups:
                 g["lr"] = self.lr
-        nan = torch.full((), math.nan)
-        extra = [nan, self.log_alpha_prime.detach().exp(), nan] if cfg.cql else []
-        if gap is not None:
-            extra = [gap.detach(), self.log_alpha_prime.detach().exp(), (gap.detach() > cfg.cql_target).float()]
+        extra = []  # the CQL columns: gap, α′, whether the constraint bound (NaN while D is empty)
+        if cfg.cql:
+            nan = torch.full((), math.nan)
+            bound = nan if gap is None else (gap.detach() > cfg.cql_target).float()
+            extra = [nan if gap is None else gap.detach(), self.log_alpha_prime.detach().exp(), bound]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if gap is not None:  # after the backward: a compiled loss may read log α′ again there
