@@ -43,7 +43,9 @@ def test_train_writes_checkpoint_logs_and_policy(smoke_run, capsys):
 
 
 def test_resume_extends_a_finished_run(smoke_run, capsys):
-    rc = main(["train", "--run-dir", str(smoke_run), "--resume", "--quiet", "--set", "run.max_iterations=4"])
+    seed = json.loads((smoke_run / "config.json").read_text())["run"]["seed"]  # the run's own value is accepted
+    rc = main(["train", "--run-dir", str(smoke_run), "--resume", "--quiet", "--set", "run.max_iterations=4",
+               "--set", f"run.seed={seed}"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["iterations"] == 4

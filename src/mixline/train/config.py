@@ -173,6 +173,14 @@ def parse_sets(items: list[str], sections: tuple[str, ...] = SECTIONS) -> dict:
     return out
 
 
+def check_resume_sets(stored: dict, sets: dict, allowed: set[str]) -> None:
+    """Refuse --resume overrides outside `allowed` that differ from the stored run's config; repeating
+    the run's own command with --resume (the same values) is accepted."""
+    changed = {f"{s}.{k}" for s, kv in sets.items() for k, v in kv.items() if stored.get(s, {}).get(k) != v}
+    if changed - allowed:
+        raise ConfigError(f"--resume can only change {sorted(allowed)}, not {sorted(changed - allowed)}")
+
+
 def load_preset(preset: str, task: str, directory: Path = PRESET_DIR) -> dict:
     path = Path(preset) if preset.endswith((".yaml", ".yml")) else directory / f"{preset}.yaml"
     if not path.is_file():

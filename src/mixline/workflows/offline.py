@@ -60,7 +60,7 @@ class OfflineResult:
 
 
 def _config(spec: OfflineSpec):
-    from mixline.train.config import merge_sections, parse_sets
+    from mixline.train.config import check_resume_sets, merge_sections, parse_sets
     from mixline.train.offline import OfflineConfig, load_offline, make_offline_config
     if spec.resume:
         if not spec.run_dir:
@@ -69,10 +69,7 @@ def _config(spec: OfflineSpec):
         cfg = OfflineConfig.from_dict(ckpt["config"])
         if spec.sets:  # only the budget may change on resume
             over = parse_sets(list(spec.sets), ("run", "cql"))
-            changed = {f"{s}.{k}" for s, kv in over.items() for k in kv}
-            if changed - RESUME_KEYS:
-                raise ConfigError(f"--resume can only change {sorted(RESUME_KEYS)}, "
-                                  f"not {sorted(changed - RESUME_KEYS)}")
+            check_resume_sets(ckpt["config"], over, RESUME_KEYS)
             cfg = type(cfg).from_dict(merge_sections(cfg.to_dict(), over))
         return cfg, Path(spec.run_dir), ckpt
     if not spec.dataset:

@@ -115,16 +115,14 @@ def _with_heldout_bank(cfg, run_dir: Path, bank_from: str | None, log):
 def _config(spec: TrainSpec, log):
     """(config, run folder, checkpoint to resume or None) of the run `spec` asks for."""
     from mixline.train import checkpoint
-    from mixline.train.config import TrainConfig, make_config, parse_sets
+    from mixline.train.config import TrainConfig, check_resume_sets, make_config, parse_sets
     if spec.resume:
         if not spec.run_dir:
             raise ConfigError("--resume needs --run-dir (the folder of the run to continue)")
         ckpt = checkpoint.load(spec.run_dir)
         sets = parse_sets(list(spec.sets))
-        changed = {f"{s}.{k}" for s, kv in sets.items() for k in kv}
-        if changed - RESUME_KEYS:
-            raise ConfigError(f"--resume can only change {sorted(RESUME_KEYS)}, not {sorted(changed - RESUME_KEYS)}")
         d = ckpt["config"]
+        check_resume_sets(d, sets, RESUME_KEYS)
         for s, kv in sets.items():
             d[s] = {**d[s], **kv}
         return TrainConfig.from_dict(d), Path(spec.run_dir), ckpt
