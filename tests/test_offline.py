@@ -305,6 +305,18 @@ def test_warm_start_fits_mean_and_spread_and_holds_alpha():
     assert algo.log_alpha.item() != alpha0
 
 
+def test_alpha_lr_zero_holds_the_temperature():
+    torch.manual_seed(0)
+    b = _batch()
+    algo = CQL(CQLConfig(hidden=(32, 32), num_actions=2, alpha_lr=0.0, init_alpha=0.01), 3, 2)
+    algo.actor.obs_norm.update(b["observations"])
+    for _ in range(5):
+        stats = algo.update(b)
+    assert algo.log_alpha.item() == pytest.approx(math.log(0.01), abs=1e-7)  # float32 of log 0.01, untouched
+    assert stats["sac/alpha"].item() == pytest.approx(0.01, rel=1e-6)
+    assert torch.isfinite(stats["loss/actor"])
+
+
 def test_warm_start_spread_on_the_head_leaves_the_trunk_to_the_mean():
     """cql.warm_start_spread: head: the same (mean, log-std), but the spread's likelihood reaches only
     the log-std's output columns; shared, it trains the trunk the mean's fit needs too."""

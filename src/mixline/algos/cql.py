@@ -174,7 +174,7 @@ class CQLConfig:
     tau: float = 0.005
     actor_lr: float = 3e-5
     critic_lr: float = 3e-4
-    alpha_lr: float = 3e-4
+    alpha_lr: float = 3e-4  # SAC's temperature rate; 0 holds α at init_alpha (no entropy tuning)
     init_alpha: float = 1.0
     num_actions: int = 10  # random and policy actions each, per state, for the CQL logsumexp
     temperature: float = 1.0
@@ -241,8 +241,8 @@ class CQLConfig:
         require(self.num_critics >= 2, f"config key 'cql.num_critics' must be >= 2, got {self.num_critics}")
         for key in ("batch_size", "num_actions"):
             require(getattr(self, key) >= 1, f"config key 'cql.{key}' must be >= 1, got {getattr(self, key)}")
-        for key in ("actor_lr", "critic_lr", "alpha_lr", "alpha_prime_lr", "init_alpha", "temperature",
-                    "reward_scale"):
+        require(self.alpha_lr >= 0, f"config key 'cql.alpha_lr' must be >= 0, got {self.alpha_lr}")
+        for key in ("actor_lr", "critic_lr", "alpha_prime_lr", "init_alpha", "temperature", "reward_scale"):
             require(getattr(self, key) > 0, f"config key 'cql.{key}' must be > 0, got {getattr(self, key)}")
         require(0 < self.gamma <= 1, f"config key 'cql.gamma' must be in (0, 1], got {self.gamma}")
         require(0 < self.tau <= 1, f"config key 'cql.tau' must be in (0, 1], got {self.tau}")
@@ -392,7 +392,7 @@ class CQL:
             if cfg.algo == "cql_bc":
                 actor_loss = actor_loss + cfg.bc_weight * self.bc_loss(obs, act, dist)
         self._step(self.actor_opt, actor_loss, self.actor.parameters())
-        if self.steps > cfg.bc_steps:  # the warm start has no entropy term: α waits for it
+        if self.steps > cfg.bc_steps and cfg.alpha_lr > 0:  # the warm start has no entropy term: α waits for it
             alpha_loss = -(self.log_alpha * (logp.detach() - self.action_dim)).mean()  # target entropy -A
             self._step(self.alpha_opt, alpha_loss, [self.log_alpha])
 
