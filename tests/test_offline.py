@@ -87,6 +87,22 @@ def test_cql_pushes_dataset_actions_above_unseen_ones():
     assert math.isfinite(stats["loss/bellman"]) and stats["cql/gap"] > 0
 
 
+def test_near_data_actions_join_the_conservative_logsumexp():
+    """cql.near_data_actions: k samples around each data action join the 3n uniform and policy
+    samples in the critics' call for the gap, and their importance weights use their Gaussian."""
+    torch.manual_seed(0)
+    b = _batch()
+    for near, importance in ((0, True), (5, True), (5, False)):
+        algo = CQL(CQLConfig(hidden=(16,), num_actions=3, near_data_actions=near, near_data_std=0.05,
+                             importance_sample=importance), 3, 2)
+        calls, q = [], algo._q
+        algo._q = lambda o, a, calls=calls, q=q: calls.append(tuple(a.shape)) or q(o, a)
+        stats = algo.update(b)
+        assert (64, 9 + near, 2) in calls and torch.isfinite(stats["cql/gap"])
+    with pytest.raises(ConfigError, match="near_data_std"):
+        CQLConfig(near_data_std=0.0).validate()
+
+
 def test_lagrange_alpha_prime_rises_while_the_gap_exceeds_its_target():
     torch.manual_seed(0)
     b = _batch()

@@ -9,7 +9,8 @@ datasets. Read top to bottom: networks, config, one update.
   Time-outs are not terminals.
 - CQL(H), importance sampled: logsumexp over `num_actions` uniform random actions (minus their
   log-density), `num_actions` policy actions at s and at s' (minus log π), all evaluated at s in one
-  ensemble call, minus Q(s, a_data): the gap each critic is pushed down by, weighted by α′·min_q_weight. With the
+  ensemble call (optionally with samples around the data's action, `near_data_actions`), minus
+  Q(s, a_data): the gap each critic is pushed down by, weighted by α′·min_q_weight. With the
   Lagrange form α′ is learned by dual ascent so that the gap settles at `target_gap`.
 - SAC entropy temperature α learned toward target entropy −action_dim.
 - `bc_steps`: the first updates train the actor to reproduce the dataset actions (warm start): the
@@ -185,6 +186,13 @@ class CQLConfig:
     # importance sampling gives its samples almost no weight and the term pushes down only the random actions
     # (docs/notebook/2026-12-23.md)
     importance_sample: bool = True
+    # a third proposal for that logsumexp: `near_data_actions` samples a_data + N(0, near_data_std²)
+    # per state (clipped to the action box; importance sampled by the Gaussian's density, the clip
+    # ignored). Uniform and policy samples left Q's maximum 0.1-0.2 RMS off a narrow dataset's
+    # actions, and the actor climbed to it (docs/notebook/2026-12-23.md); these push Q down around
+    # each data action, so the data's action is where Q peaks locally. 0: CQL's own two proposals
+    near_data_actions: int = 0
+    near_data_std: float = 0.1
     min_q_weight: float = 1.0
     lagrange: bool = True
     target_gap: float = 5.0
@@ -239,6 +247,9 @@ class CQLConfig:
 
     def validate(self) -> None:
         require(self.num_critics >= 2, f"config key 'cql.num_critics' must be >= 2, got {self.num_critics}")
+        require(self.near_data_actions >= 0 and self.near_data_std > 0,
+                f"config keys 'cql.near_data_actions' must be >= 0 and 'cql.near_data_std' > 0, got "
+                f"{self.near_data_actions}, {self.near_data_std}")
         for key in ("batch_size", "num_actions"):
             require(getattr(self, key) >= 1, f"config key 'cql.{key}' must be >= 1, got {getattr(self, key)}")
         require(self.alpha_lr >= 0, f"config key 'cql.alpha_lr' must be >= 0, got {self.alpha_lr}")
@@ -414,10 +425,15 @@ class CQL:
         # CQL(H) gap, importance sampled: all 3n sampled actions of every state in one call
         rand = torch.rand((bsz, n, self.action_dim), device=obs.device) * 2 - 1
         uniform_logp = torch.full((bsz, n), self.action_dim * math.log(0.5), device=obs.device)
-        q_sampled = self._q(obs, torch.cat([rand, a_nxt, a_cur], 1))  # (E, B, 3n)
+        samples, log_density = [rand, a_nxt, a_cur], [uniform_logp, logp_nxt, logp_cur]
+        if cfg.near_data_actions:
+            noise = torch.randn((bsz, cfg.near_data_actions, self.action_dim), device=obs.device) * cfg.near_data_std
+            samples.append((act.unsqueeze(1) + noise).clamp(-1.0, 1.0))
+            log_density.append((-0.5 * (noise / cfg.near_data_std) ** 2).sum(-1)
+                               - self.action_dim * (math.log(cfg.near_data_std) + 0.5 * math.log(2 * math.pi)))
+        q_sampled = self._q(obs, torch.cat(samples, 1))  # (E, B, 3n [+ near_data_actions])
         if cfg.importance_sample:
-            gap = conservative_gap(q_sampled, torch.cat([uniform_logp, logp_nxt, logp_cur], 1), q_data,
-                                   cfg.temperature)
+            gap = conservative_gap(q_sampled, torch.cat(log_density, 1), q_data, cfg.temperature)
         else:
             q_all = torch.cat([q_sampled, q_data.unsqueeze(-1)], -1)  # (E, B, 3n + 1)
             gap = conservative_gap(q_all, None, q_data, cfg.temperature)
