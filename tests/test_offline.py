@@ -321,6 +321,17 @@ def test_warm_start_fits_mean_and_spread_and_holds_alpha():
     assert algo.log_alpha.item() != alpha0
 
 
+def test_fresh_actor_optimizer_restarts_adam_when_the_warm_start_ends():
+    torch.manual_seed(0)
+    b = _batch()
+    for fresh in (False, True):
+        algo = CQL(CQLConfig(hidden=(16,), num_actions=2, bc_steps=3, fresh_actor_optimizer=fresh), 3, 2)
+        for _ in range(4):
+            algo.update(b)
+        steps = {int(st["step"]) for st in algo.actor_opt.state.values()}
+        assert steps == ({1} if fresh else {4})  # the first CQL step is Adam's first, or its fourth
+
+
 def test_alpha_lr_zero_holds_the_temperature():
     torch.manual_seed(0)
     b = _batch()

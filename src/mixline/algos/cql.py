@@ -208,6 +208,11 @@ class CQLConfig:
     # 0.11-0.14 RMS from the data's where BC alone reaches 0.06 by 2k updates and 0.04 by 12k
     # (docs/notebook/2026-12-23.md)
     warm_start_spread: Literal["shared", "head"] = "shared"
+    # the actor's Adam starts afresh when the warm start ends. Kept, its second moments are those of
+    # the converged BC loss, far below the Q loss's gradients, so the first few hundred CQL steps are
+    # several times the actor rate (Adam's step ≈ m/√v): in every screen on the chained data the
+    # actor left the data in the first 1k CQL updates and not after (docs/notebook/2026-12-23.md)
+    fresh_actor_optimizer: bool = False
     # cql_bc after the warm start: actor loss (α·log π − Q)/mean|Q| + bc_weight·bc_loss (TD3+BC's
     # form). Keeps the policy on the data's actions, where narrow data leave CQL's importance-sampled
     # term blind (docs/notebook/2026-12-17-and-before.md); algo cql has no such term
@@ -393,6 +398,8 @@ class CQL:
 
         # actor and temperature: one actor pass at s serves the sample and the BC terms
         warm = self.steps <= cfg.bc_steps
+        if cfg.fresh_actor_optimizer and cfg.bc_steps and self.steps == cfg.bc_steps + 1:
+            self.actor_opt.state.clear()  # Adam's moments and step count restart with the new objective
         dist = self._dist(obs, std_head_only=True) if warm and cfg.warm_start_spread == "head" else self._dist(obs)
         pi, logp = self.actor.sample(obs, dist=dist)
         if warm:
