@@ -114,6 +114,18 @@ def test_lagrange_alpha_prime_rises_while_the_gap_exceeds_its_target():
         assert (algo.log_alpha_prime.item() - before) * direction > 0
 
 
+def test_offline_preset_entries_per_algorithm(tmp_path):
+    """The cpu preset's `algos: cql` entry (CQL's own settings) reaches --algo cql only; --set wins over it."""
+    from mixline.train.offline import make_offline_config
+    path = _dataset(tmp_path / "d")
+    cql = make_offline_config(str(path), "cpu", ["cql.algo=cql"]).cql
+    assert (cql.importance_sample, cql.bc_steps, cql.warm_start_spread) == (False, 12000, "head")
+    for other in ("cql_bc", "iql", "bc"):
+        c = make_offline_config(str(path), "cpu", [f"cql.algo={other}"]).cql
+        assert (c.importance_sample, c.bc_steps, c.warm_start_spread) == (True, 2000, "shared"), other
+    assert make_offline_config(str(path), "cpu", ["cql.algo=cql", "cql.bc_steps=5"]).cql.bc_steps == 5
+
+
 def test_bc_recovers_the_datas_actions(tmp_path):
     path = _dataset(tmp_path / "d")
     cfg = build_offline(str(path), {"run": {"updates": 600, "log_every": 200, "checkpoint_every": 600},

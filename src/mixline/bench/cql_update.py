@@ -9,6 +9,7 @@ backward, counted by torch's FlopCounterMode) and the rate they imply, and the u
 timed alone at the same thread count (mixline.bench.matmul_bound), over its measured time."""
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import time
 
@@ -32,7 +33,9 @@ def synthetic_data(size: int, seed: int) -> dict[str, torch.Tensor]:
 
 
 def _learner(cql_cfg, seed: int):
-    """(learner, a function drawing its next synthetic batch), both seeded."""
+    """(learner, a function drawing its next synthetic batch), both seeded. No warm start: the
+    update timed is the algorithm's own (a BC warm start's actor loss is another)."""
+    cql_cfg = dataclasses.replace(cql_cfg, bc_steps=0)
     torch.manual_seed(seed)
     data = synthetic_data(16 * cql_cfg.batch_size, seed)
     algo = make_offline_algo(cql_cfg, OBS_DIM, ACTION_DIM)

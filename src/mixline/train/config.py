@@ -181,7 +181,9 @@ def check_resume_sets(stored: dict, sets: dict, allowed: set[str]) -> None:
         raise ConfigError(f"--resume can only change {sorted(allowed)}, not {sorted(changed - allowed)}")
 
 
-def load_preset(preset: str, task: str, directory: Path = PRESET_DIR) -> dict:
+def load_preset(preset: str, task: str, directory: Path = PRESET_DIR, group: str = "tasks") -> dict:
+    """A preset's `defaults` with its `group` entry for `task` over them (training presets: per
+    task; offline presets: `algos`, per algorithm)."""
     path = Path(preset) if preset.endswith((".yaml", ".yml")) else directory / f"{preset}.yaml"
     if not path.is_file():
         known = sorted(p.stem for p in directory.glob("*.yaml"))
@@ -189,9 +191,8 @@ def load_preset(preset: str, task: str, directory: Path = PRESET_DIR) -> dict:
     data = yaml.safe_load(path.read_text()) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"preset file {path} must hold a mapping")
-    tasks = data.get("tasks", {}) or {}
-    sections = merge_sections(data.get("defaults", {}) or {}, tasks.get(task, {}) or {})
-    return sections
+    entries = data.get(group, {}) or {}
+    return merge_sections(data.get("defaults", {}) or {}, entries.get(task, {}) or {})
 
 
 def make_config(task: str, preset: str, sets: list[str] | None = None) -> TrainConfig:

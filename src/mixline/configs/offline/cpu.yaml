@@ -9,3 +9,13 @@ defaults:
   run: {updates: 24000, log_every: 100, checkpoint_every: 1000, max_minutes: 75}
   cql: {batch_size: 256, num_actions: 4, actor_lr: 1.0e-3, bc_steps: 2000, backup: mean, init_alpha: 0.01}
   # (cql_bc's BC weight is cql.bc_weight, default 1.0; algo cql has no BC term)
+# Per algorithm, over the defaults (then --set over both).
+algos:
+  # CQL without a BC term, the best of 11 screens on recipe seed 2's chained data (151/256, seed 100;
+  # docs/notebook/2026-12-23.md): the raw-Q logsumexp (importance sampling gives a narrow policy's
+  # own samples no weight), a fixed weight 1, a 12k-update BC warm start at BC's rate with the spread
+  # fitted on the log-std's columns only, then CQL's actor rate 3e-5. No screen kept the actor on the
+  # data's actions (0.06-0.16 RMS off after the switch, where BC is at 0.04).
+  cql:
+    cql: {importance_sample: false, lagrange: false, min_q_weight: 1.0, bc_steps: 12000, bc_lr: 1.0e-3,
+          actor_lr: 3.0e-5, warm_start_spread: head, compile: true, fused_optimizer: true}
