@@ -7,7 +7,9 @@ import json
 import sys
 from pathlib import Path
 
-from mixline.report.ablation import constraint_summary, read_history
+from mixline.data.atomic import atomic_write_text
+from mixline.report.ablation import constraint_summary
+from mixline.report.curves import read_history
 
 run, out, command = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
 hist = read_history(run)
@@ -16,7 +18,5 @@ d = {"command": command, "config": json.loads((run / "config.json").read_text())
      "provenance": json.loads((run / "provenance.json").read_text()) if (run / "provenance.json").exists() else None,
      "constraint": constraint_summary(run),
      "course": [{k: r[k] for k in keys if k in r} for r in hist]}
-tmp = out.with_suffix(".tmp")
-tmp.write_text(json.dumps(d, indent=1) + "\n")
-tmp.replace(out)
+atomic_write_text(out, json.dumps(d, indent=1) + "\n")
 print(out, d["constraint"]["bound_fraction"], len(d["course"]))

@@ -7,16 +7,17 @@ import json
 import sys
 from pathlib import Path
 
+from mixline.data.atomic import atomic_write_text
+from mixline.report.curves import read_history
+
 run, out, command = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
 keys = ("cql/gap", "cql/alpha_prime", "sac/alpha", "q/data_mean", "q/target_mean", "sac/entropy", "iql/v_mean",
         "iql/advantage_mean", "iql/weight_mean", "iql/weight_max", "iql/weight_clipped")
-hist = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines()]
+hist = read_history(run)
 diag = [{"update": r["update"], **{k: v for k, v in r.items() if k in keys or k.startswith("diag/")}}
         for r in hist if any(k.startswith("diag/") for k in r)]
 d = {"command": command, "config": json.loads((run / "config.json").read_text()),
      "provenance": json.loads((run / "provenance.json").read_text()),
      "eval": json.loads((run / "eval.json").read_text()), "diagnostics": diag}
-tmp = out.with_suffix(".tmp")
-tmp.write_text(json.dumps(d, indent=1) + "\n")
-tmp.replace(out)
+atomic_write_text(out, json.dumps(d, indent=1) + "\n")
 print(out, d["eval"]["successes"], d["eval"]["success_rate"], len(diag))

@@ -188,9 +188,9 @@ class CQLConfig:
     importance_sample: bool = True
     # a third proposal for that logsumexp: `near_data_actions` samples a_data + N(0, near_data_std²)
     # per state (clipped to the action box; importance sampled by the Gaussian's density, the clip
-    # ignored). Uniform and policy samples left Q's maximum 0.1-0.2 RMS off a narrow dataset's
-    # actions, and the actor climbed to it (docs/notebook/2026-12-23.md); these push Q down around
-    # each data action, so the data's action is where Q peaks locally. 0: CQL's own two proposals
+    # ignored): pushes Q down around each data action, against Q's maximum sitting off a narrow
+    # dataset's actions. Screened on the chained data (8 samples, σ 0.1): the actor still left the
+    # data, 47/256 (docs/notebook/2026-12-23.md). 0: CQL's own two proposals
     near_data_actions: int = 0
     near_data_std: float = 0.1
     min_q_weight: float = 1.0
@@ -208,10 +208,10 @@ class CQLConfig:
     # 0.11-0.14 RMS from the data's where BC alone reaches 0.06 by 2k updates and 0.04 by 12k
     # (docs/notebook/2026-12-23.md)
     warm_start_spread: Literal["shared", "head"] = "shared"
-    # the actor's Adam starts afresh when the warm start ends. Kept, its second moments are those of
-    # the converged BC loss, far below the Q loss's gradients, so the first few hundred CQL steps are
-    # several times the actor rate (Adam's step ≈ m/√v): in every screen on the chained data the
-    # actor left the data in the first 1k CQL updates and not after (docs/notebook/2026-12-23.md)
+    # the actor's Adam starts afresh when the warm start ends (kept, its second moments are the
+    # converged BC loss's, below the Q loss's gradients, so its first CQL steps exceed the rate).
+    # Screened on the chained data: the actor left the data in its first 1k CQL updates all the
+    # same, 22/256, so the moments were not the cause (docs/notebook/2026-12-23.md)
     fresh_actor_optimizer: bool = False
     # cql_bc after the warm start: actor loss (α·log π − Q)/mean|Q| + bc_weight·bc_loss (TD3+BC's
     # form). Keeps the policy on the data's actions, where narrow data leave CQL's importance-sampled

@@ -107,7 +107,7 @@ def build_offline(dataset: str, sections: dict, preset: str = "") -> OfflineConf
 
 def make_offline_config(dataset: str, preset: str, sets: list[str] | None = None) -> OfflineConfig:
     over = parse_sets(sets or [], SECTIONS)
-    algo = over.get("cql", {}).get("algo", load_preset(preset, "", OFFLINE_PRESETS).get("cql", {}).get("algo", "cql"))
+    algo = over.get("cql", {}).get("algo") or load_preset(preset, "", OFFLINE_PRESETS).get("cql", {}).get("algo", "cql")
     sections = merge_sections(load_preset(preset, algo, OFFLINE_PRESETS, group="algos"), over)
     return build_offline(dataset, sections, preset)
 
