@@ -3,6 +3,11 @@ episodes, the JSON and table, a finished run kept on a second call, bad input re
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -69,3 +74,28 @@ def test_compare_jobs_learn_the_same_runs_in_worker_processes(dataset, tmp_path,
     assert seed0 != seed1  # the equality above is not trivial: another seed learns otherwise
     assert main(args("jobs", "--jobs", "0")) == 2
     assert "--jobs must be >= 1" in capsys.readouterr().err
+
+
+def test_a_signal_to_compare_jobs_saves_the_runs_in_progress_and_starts_no_more(dataset, tmp_path):
+    """SIGTERM to `compare --jobs 2` reaches its two runs: each saves a checkpoint and ends with it;
+    the queued third run never starts, and the command says how to continue."""
+    out = tmp_path / "c"
+    cmd = [sys.executable, "-m", "mixline", "compare", f"short={dataset}", "--algos", "bc", "--seeds", "3",
+           "--set", "run.updates=10000000", "--set", "run.checkpoint_every=10000000", "--set", "cql.batch_size=16",
+           "--set", "run.threads=1", "--episodes", "2", "--out", str(out), "--jobs", "2", "--quiet"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+    run_dirs = [out / "short" / "bc" / f"s{s}" for s in range(3)]
+    try:
+        deadline = time.monotonic() + 180
+        while not all((d / "config.json").is_file() for d in run_dirs[:2]):  # both runs are learning
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            time.sleep(0.2)
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()  # a no-op once it has ended
+    assert proc.returncode == 2 and "stopped by a signal" in err and "run the same command again" in err
+    for d in run_dirs[:2]:
+        assert (d / "checkpoints" / "latest.pt").is_file()  # saved at the signal, not periodically
+    assert not run_dirs[2].exists()

@@ -7,6 +7,7 @@ the best offline-RL algorithm against the best imitation baseline (BC, filtered 
 run (its eval.json) is skipped, an interrupted one resumed: the same command continues. With
 `jobs` > 1 the pending runs are learned that many at a time, in worker processes that share the
 machine's cores (torch and physics threads: cores // jobs each); the result is the same JSON.
+SIGTERM or SIGINT to the command stops the runs in progress (they save) and starts no more.
 
 Algorithms are the offline ones (`mixline offline --algo`) or NAME=ALGO, a named variant with its
 own overrides (`algo_sets` "NAME:KEY=VALUE", e.g. `cql_abs=cql` with `cql_abs:cql.success=absorbing`).
@@ -156,6 +157,25 @@ def learn_and_evaluate(job: RunJob) -> float:
     return ev.success_rate
 
 
+def _learn_in_worker(job: RunJob) -> None:
+    """A worker process's whole life: one run; a failure leaves a one-line error and exit status 1."""
+    import sys
+    try:
+        learn_and_evaluate(job)
+    except ConfigError as err:
+        print(f"mixline compare: {err}", file=sys.stderr)
+        sys.exit(1)
+
+
+def _tell_to_stop(running: dict, told: set) -> None:
+    """SIGTERM, once, to each running run: it finishes its update and saves. Once only: a run that has
+    left its training loop saves under the default handler, which a second signal would kill."""
+    for proc, _ in running.values():
+        if proc.pid not in told:
+            proc.terminate()
+            told.add(proc.pid)
+
+
 def _learn_all(pending: list[RunJob], jobs: int, log) -> None:
     if jobs == 1 or len(pending) <= 1:
         for job in pending:
@@ -164,22 +184,48 @@ def _learn_all(pending: list[RunJob], jobs: int, log) -> None:
         return
     import multiprocessing
     import os
-    from concurrent.futures import ProcessPoolExecutor, as_completed
     from dataclasses import replace
+    from multiprocessing.connection import wait
 
     from mixline.sim.cpu import default_threads
+    from mixline.train.runlog import stop_on_signals
 
     threads = max(1, default_threads() // jobs)
-    # spawn: a fresh interpreter per worker (forking a process that holds torch's thread pools is unsafe)
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(learn_and_evaluate, replace(job, threads=threads)): job for job in pending}
-        log(f"[compare] {len(pending)} runs, {jobs} at a time, {threads} thread(s) each (pid {os.getpid()})")
+    # spawn: a fresh interpreter per run (forking a process that holds torch's thread pools is unsafe).
+    # One process per run, started and signalled from here: a SIGTERM or SIGINT to this process reaches
+    # the runs in progress (each finishes its update and saves) and no further run starts. (A pool's
+    # workers outlive a signalled parent and take the next queued run.)
+    ctx = multiprocessing.get_context("spawn")
+    queue, running, failed, told = list(pending), {}, [], set()
+    log(f"[compare] {len(pending)} runs, {jobs} at a time, {threads} thread(s) each (pid {os.getpid()})")
+    with stop_on_signals() as stop:
         try:
-            for fut in as_completed(futures):
-                log(f"[compare] {futures[fut].label}: success {fut.result():.3f}")
-        except BaseException:
-            pool.shutdown(wait=True, cancel_futures=True)  # runs already started finish (or save) first
-            raise
+            while running or (queue and stop["signal"] is None):
+                while queue and len(running) < jobs and stop["signal"] is None:
+                    job = queue.pop(0)
+                    proc = ctx.Process(target=_learn_in_worker, args=(replace(job, threads=threads),))
+                    proc.start()
+                    running[proc.sentinel] = (proc, job)
+                    log(f"[compare] {job.label} (pid {proc.pid})")
+                if stop["signal"] is not None:
+                    _tell_to_stop(running, told)
+                for sentinel in wait(list(running), timeout=1.0):
+                    proc, job = running.pop(sentinel)
+                    proc.join()
+                    if proc.exitcode == 0:
+                        rate = json.loads((Path(job.run_dir) / EVAL_FILE).read_text())["success_rate"]
+                        log(f"[compare] {job.label}: success {rate:.3f}")
+                    else:
+                        failed.append(job.label)
+        finally:  # also on a second SIGINT: the runs still stop and save first
+            _tell_to_stop(running, told)
+            for proc, _ in running.values():
+                proc.join()
+    if stop["signal"] is not None:
+        raise ConfigError("compare: stopped by a signal; the runs in progress saved; run the same command "
+                          "again to continue")
+    if failed:
+        raise ConfigError(f"compare: {len(failed)} run(s) failed ({'; '.join(failed)}); their errors are above")
 
 
 def _best_against_imitation(algos: dict, summary: dict, welch) -> dict | None:
