@@ -111,6 +111,23 @@ def test_seeds_start_where_asked_and_the_json_lists_every_run(tmp_path):
         assert r["eval_episodes"] == 2 and 0.0 <= r["success"] <= 1.0 and r["iterations"] == 2
         assert r["env_steps"] == 16 and r["wall_clock_s"] >= 0 and "train_success_rolling" in r
     assert d["preset"] == "smoke" and d["provenance"]["cpus"] >= 1 and "--first-seed 7" in d["command"]
+    cell = d["summary"]["coffee/grasp_lift"]["ppo"]
+    assert cell["per_seed"] == [r["success"] for r in d["runs"]] and cell["ci95"][0] <= cell["mean"] <= cell["ci95"][1]
+    assert d["tests"] == []  # one arm: nothing to test against
+
+
+def test_the_json_summary_gives_each_arm_its_interval_and_welch_tests_between_arms():
+    from mixline.report.ablation import success_summary
+    rows = [{"task": "t", "arm": arm, "success": x} for arm, xs in (("hold", (0.5, 0.7, 0.9)), ("lock", (0.2, 0.2)),
+                                                                    ("none", (0.2, 0.2, None))) for x in xs]
+    out = success_summary(rows)
+    hold = out["summary"]["t"]["hold"]
+    assert hold["mean"] == pytest.approx(0.7) and hold["ci95"] == pytest.approx([0.2032, 1.0], abs=1e-4)
+    assert out["summary"]["t"]["none"]["per_seed"] == [0.2, 0.2]  # a run not yet evaluated is left out
+    tests = {t["arms"]: t for t in out["tests"]}
+    assert set(tests) == {"lock − hold", "none − hold", "none − lock"}
+    assert tests["lock − hold"]["difference"] == pytest.approx(-0.5) and 0 < tests["lock − hold"]["p"] < 0.1
+    assert tests["none − lock"]["t"] is None and tests["none − lock"]["difference"] == 0  # no spread in either
 
 
 def test_table_gives_the_final_tenth_mean_std_and_interval_over_seeds(tmp_path):

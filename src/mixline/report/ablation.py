@@ -185,6 +185,31 @@ def _differences(runs: dict, metrics: dict, finals_of: dict) -> list[str]:
     return ["", "| task | metric | arms | difference of means | Welch's t-test |", "|---|---|---|---|---|", *rows]
 
 
+def success_summary(rows: list[dict]) -> dict:
+    """From `runs_json` rows: per task and arm the final evaluations' success (mean, 95% interval,
+    per seed), and Welch's test of every arm against every earlier one (both >= 2 evaluated seeds;
+    t and p None where neither arm has spread)."""
+    by: dict = {}
+    for r in rows:
+        if r["success"] is not None:
+            by.setdefault(r["task"], {}).setdefault(r["arm"], []).append(r["success"])
+    summary, tests = {}, []
+    for task, arms in by.items():
+        summary[task] = {}
+        for arm, xs in arms.items():
+            m, lo, hi = mean_ci(xs, rate=True)
+            summary[task][arm] = {"mean": m, "ci95": [lo, hi], "per_seed": xs}
+        names = list(arms)
+        for base, arm in ((names[i], names[j]) for j in range(len(names)) for i in range(j)):
+            a, b = arms[base], arms[arm]
+            if len(a) < 2 or len(b) < 2:
+                continue
+            t, df, p = welch(a, b)
+            tests.append({"task": task, "arms": f"{arm} − {base}", "difference": float(np.mean(b) - np.mean(a)),
+                          **({"t": None, "dof": None, "p": None} if math.isnan(t) else {"t": t, "dof": df, "p": p})})
+    return {"summary": summary, "tests": tests}
+
+
 def constraint_summary(run_dir) -> dict | None:
     """How a CQL+PPO run's conservative constraint behaved: the iteration means of the gap
     E_ρV − E_DV the penalty acts on, the fraction of PPO minibatch steps where it exceeded τ (the

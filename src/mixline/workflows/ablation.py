@@ -115,8 +115,16 @@ def run_ablation(spec: AblationSpec) -> AblationResult:
 
 
 def runs_json(runs: dict, spec: AblationSpec) -> dict:
-    """Every finished run's figures: its done.json (training) and eval.json (final evaluation)."""
-    from mixline.report.ablation import EVAL_FILE, constraint_summary, first_reaching, heldout_curve, phase_history
+    """Every finished run's figures (its done.json, training, and eval.json, final evaluation), and
+    per arm the evaluations' success with its interval and Welch's tests between arms."""
+    from mixline.report.ablation import (
+        EVAL_FILE,
+        constraint_summary,
+        first_reaching,
+        heldout_curve,
+        phase_history,
+        success_summary,
+    )
     from mixline.train.provenance import current
     rows = []
     for task, cells in runs.items():
@@ -137,7 +145,7 @@ def runs_json(runs: dict, spec: AblationSpec) -> dict:
                              "reached_90": first_reaching(d, 0.9), "phases": phase_history(d),
                              "constraint": constraint_summary(d)})
     return {"command": spec.command, "preset": spec.preset, "provenance": current(),
-            "runs": rows}
+            "runs": rows, **success_summary(rows)}
 
 
 def parse_arms(spec: str) -> dict[str, str]:
