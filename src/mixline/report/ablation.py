@@ -167,12 +167,17 @@ def table(runs: dict, wall: dict) -> str:
     return "\n".join(lines + _differences(runs, metrics, finals_of) + _constraint(runs))
 
 
+def earlier_pairs(items: list) -> list[tuple]:
+    """(earlier, later) for every pair of `items`, grouped by the later one: each arm is tested
+    against every arm listed before it."""
+    return [(items[i], items[j]) for j in range(len(items)) for i in range(j)]
+
+
 def _differences(runs: dict, metrics: dict, finals_of: dict) -> list[str]:
     """Each arm against every earlier one of its task, per metric (both with >= 2 seeds)."""
     rows = []
     for task, algos in runs.items():
-        arms = list(algos.items())
-        for (base, base_dirs), (algo, dirs) in ((arms[i], arms[j]) for j in range(len(arms)) for i in range(j)):
+        for (base, base_dirs), (algo, dirs) in earlier_pairs(list(algos.items())):
             if len(base_dirs) < 2 or len(dirs) < 2:
                 continue
             for key, label in metrics[task]:
@@ -199,8 +204,7 @@ def success_summary(rows: list[dict]) -> dict:
         for arm, xs in arms.items():
             m, lo, hi = mean_ci(xs, rate=True)
             summary[task][arm] = {"mean": m, "ci95": [lo, hi], "per_seed": xs}
-        names = list(arms)
-        for base, arm in ((names[i], names[j]) for j in range(len(names)) for i in range(j)):
+        for base, arm in earlier_pairs(list(arms)):
             a, b = arms[base], arms[arm]
             if len(a) < 2 or len(b) < 2:
                 continue
