@@ -121,7 +121,10 @@ def plot(runs: dict, out) -> Path:
             ax.plot(grid, m, color=f"C{k}", label=f"{algo} ({len(curves)} seeds)")
             if len(curves) > 1:
                 half = T95.get(len(curves) - 1, 1.96) * ys.std(0, ddof=1) / math.sqrt(len(curves))
-                ax.fill_between(grid, m - half, m + half, color=f"C{k}", alpha=0.2)
+                lo, hi = m - half, m + half
+                if any(r in key for r in RATE_KEYS):  # a rate's band within the values it can take
+                    lo, hi = lo.clip(0.0, 1.0), hi.clip(0.0, 1.0)
+                ax.fill_between(grid, lo, hi, color=f"C{k}", alpha=0.2)
         smoothed = not (key.endswith("rolling") or key == HELDOUT)
         ax.set(title=task, xlabel="env steps", ylabel=label + (" (20-it. mean)" if smoothed else ""))
         ax.legend(fontsize=8)
@@ -192,18 +195,25 @@ def _differences(runs: dict, metrics: dict, finals_of: dict) -> list[str]:
 
 def success_summary(rows: list[dict]) -> dict:
     """From `runs_json` rows: per task and arm the final evaluations' success (mean, 95% interval,
-    per seed), and Welch's test of every arm against every earlier one (both >= 2 evaluated seeds;
-    t and p None where neither arm has spread)."""
+    per seed) and how many runs reached 90% held-out success (their mean env steps and wall-clock
+    then), and Welch's test of every arm against every earlier one (both >= 2 evaluated seeds; t
+    and p None where neither arm has spread)."""
     by: dict = {}
+    reached: dict = {}
     for r in rows:
         if r["success"] is not None:
             by.setdefault(r["task"], {}).setdefault(r["arm"], []).append(r["success"])
+            reached.setdefault((r["task"], r["arm"]), []).append(r.get("reached_90"))
     summary, tests = {}, []
     for task, arms in by.items():
         summary[task] = {}
         for arm, xs in arms.items():
             m, lo, hi = mean_ci(xs, rate=True)
-            summary[task][arm] = {"mean": m, "ci95": [lo, hi], "per_seed": xs}
+            hits = [h for h in reached[task, arm] if h]
+            summary[task][arm] = {"mean": m, "ci95": [lo, hi], "per_seed": xs, "reached_90": {
+                "runs": len(hits), "of": len(xs),
+                "env_steps_mean": float(np.mean([h["env_steps"] for h in hits])) if hits else None,
+                "wall_s_mean": float(np.mean([h["wall_s"] for h in hits])) if hits else None}}
         for base, arm in earlier_pairs(list(arms)):
             a, b = arms[base], arms[arm]
             if len(a) < 2 or len(b) < 2:
