@@ -104,7 +104,7 @@ def test_bench_cql_times_a_variant_against_the_base_interleaved(capsys):
 
 def test_bench_cql_refuses_unknown_algos(capsys):
     assert main(["bench", "cql", "--algos", "sac"]) == 2
-    assert "--algos takes cql, cql_bc, iql and/or bc" in capsys.readouterr().err
+    assert "--algos takes cql, cql_bc, cql_awr, iql and/or bc" in capsys.readouterr().err
 
 
 def test_matmul_bound_records_each_matmul_with_its_layout():

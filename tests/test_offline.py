@@ -120,6 +120,8 @@ def test_offline_preset_entries_per_algorithm(tmp_path):
     path = _dataset(tmp_path / "d")
     cql = make_offline_config(str(path), "cpu", ["cql.algo=cql"]).cql
     assert (cql.importance_sample, cql.bc_steps, cql.warm_start_spread) == (False, 12000, "head")
+    awr = make_offline_config(str(path), "cpu", ["cql.algo=cql_awr"]).cql
+    assert (awr.importance_sample, awr.lagrange, awr.bc_steps, awr.actor_schedule) == (False, False, 2000, "cosine")
     for other in ("cql_bc", "iql", "bc"):
         c = make_offline_config(str(path), "cpu", [f"cql.algo={other}"]).cql
         assert (c.importance_sample, c.bc_steps, c.warm_start_spread) == (True, 2000, "shared"), other
@@ -187,7 +189,7 @@ def test_cosine_actor_rate_decays_to_zero_and_resumes_on_schedule(tmp_path):
     assert build_offline(str(path), {"cql": auto}).cql.actor_schedule == "cosine"
     bc = OfflineRunner(build_offline(str(path), {**sections, "cql": {**sections["cql"], **auto, "algo": "bc"}}),
                        tmp_path / "bc", writer=False)
-    bc.train()  # "auto" leaves every algorithm but IQL at its constant rate
+    bc.train()  # "auto" leaves every algorithm but IQL and CQL-AWR at its constant rate
     assert [h["lr/actor"] for h in bc.history] == [1e-3] * 4
     # a run saved before the key existed (it learned at a constant rate) resumes at one
     old = straight.cfg.to_dict()
@@ -500,6 +502,21 @@ def test_iql_mse_extraction_also_prefers_the_better_actions():
     better data."""
     iql, _ = _fit_bandit("iql", awr_loss="mse")
     assert float((iql - torch.tensor([0.5, 0.5])).norm()) < 0.25
+
+
+def test_cql_awr_prefers_the_better_actions_with_its_conservative_term_on():
+    """CQL-AWR (CQL's critics, the actor by advantage-weighted regression on the data's actions)
+    moves toward the best action in the data where BC copies their average (≈ 0, 0.71 from the
+    best); its conservative term keeps its full weight (α′ fixed at 1) and its actor loss is
+    weighted regression, not BC. (The term pushes Q down where the policy's own samples lie, so
+    on this wide data it holds the policy short of the best action: ~0.39 from it; without the
+    term ~0.08.)"""
+    awr, stats = _fit_bandit("cql_awr", lagrange=False, importance_sample=False, max_weight=100.0, bc_steps=200)
+    assert float((awr - torch.tensor([0.5, 0.5])).norm()) < 0.5 and float(awr.min()) > 0.1, awr
+    assert float(stats["cql/alpha_prime"]) == 1.0 and float(stats["loss/cql"]) != 0.0
+    # the weights differ between the data's actions (equal weights would make the loss BC's)
+    assert float(stats["awr/weight_max"]) > 1.5 * float(stats["awr/weight_mean"])
+    assert float(stats["sac/alpha"]) == 1.0  # no entropy term: α is not tuned
 
 
 def test_filtered_bc_copies_the_successful_episodes_only(tmp_path, capsys):

@@ -16,7 +16,7 @@ import json
 import numpy as np
 import torch
 
-from mixline.algos.cql import make_offline_algo
+from mixline.algos.cql import advantage_weights, make_offline_algo
 from mixline.data.dataset import dataset_meta, load_flat, open_dataset
 from mixline.train.offline import OfflineConfig, absorbing_success, diagnostics, load_offline
 
@@ -56,7 +56,7 @@ def main() -> None:
              "actions": torch.as_tensor(flat["actions"][idx]), "success": torch.as_tensor(flat["success"][idx])}
     with torch.no_grad():
         err = (algo.actor(batch["observations"]) - batch["actions"]).numpy()
-    adv = algo.advantages(batch["observations"], batch["actions"]) if cfg.cql.algo == "iql" else None
+    adv = algo.advantages(batch["observations"], batch["actions"]) if cfg.cql.algo in ("iql", "cql_awr") else None
     stage = flat["stage"][idx]
     fingers = np.r_[7:9, 16:18]  # per arm: 7 joints, then 2 fingers
     joints = np.setdiff1d(np.arange(err.shape[1]), fingers)
@@ -71,11 +71,11 @@ def main() -> None:
                         "action_rms_joints": float(np.sqrt((err[m][:, joints] ** 2).mean())),
                         "action_rms_fingers": float(np.sqrt((err[m][:, fingers] ** 2).mean())),
                         "mc_return_mean": float(ret[idx][m].mean())}
-        if adv is not None:  # IQL: how far its advantage weights shrink the batch
-            a = adv[torch.as_tensor(m)]
-            w = algo.weights(a)
-            rows[str(k)].update({"iql_advantage_std": float(a.std()), "iql_weight_max": float(w.max()),
-                                 "iql_weight_ess": float(w.sum() ** 2 / (w**2).sum() / len(w))})
+        if adv is not None:  # IQL, CQL-AWR: how far the advantage weights shrink the batch
+            a, p = adv[torch.as_tensor(m)], cfg.cql.algo  # keys prefixed iql_ or cql_awr_
+            w = advantage_weights(a, cfg.cql)
+            rows[str(k)].update({f"{p}_advantage_std": float(a.std()), f"{p}_weight_max": float(w.max()),
+                                 f"{p}_weight_ess": float(w.sum() ** 2 / (w**2).sum() / len(w))})
     print(json.dumps({"run": args.run, "algo": cfg.cql.algo, "success": cfg.cql.success, "updates": algo.steps,
                       "by_stage_reached": rows}, indent=1))
 

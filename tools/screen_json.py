@@ -12,7 +12,8 @@ from mixline.report.curves import read_history
 
 run, out, command = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
 keys = ("cql/gap", "cql/alpha_prime", "sac/alpha", "q/data_mean", "q/target_mean", "sac/entropy", "iql/v_mean",
-        "iql/advantage_mean", "iql/weight_mean", "iql/weight_max", "iql/weight_clipped")
+        "iql/advantage_mean", "iql/weight_mean", "iql/weight_max", "iql/weight_clipped", "awr/advantage_mean",
+        "awr/weight_mean", "awr/weight_max", "awr/weight_clipped")
 hist = read_history(run)
 diag = [{"update": r["update"], **{k: v for k, v in r.items() if k in keys or k.startswith("diag/")}}
         for r in hist if any(k.startswith("diag/") for k in r)]

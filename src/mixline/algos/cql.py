@@ -18,6 +18,11 @@ datasets. Read top to bottom: networks, config, one update.
 - After it the actor minimises (α·log π − min Q)/mean|Q| (`algo: cql`), plus `bc_weight` × the
   squared-error BC term with `algo: cql_bc` (TD3+BC's normalisation, so the weight does not depend
   on the reward scale): a policy with that term is reported as CQL+BC, not CQL.
+- CQL-AWR (`algo: cql_awr`): the same conservative critics, with the actor extracted from them by
+  advantage-weighted regression on the data's actions (AWAC/CRR's form): weights exp(β·(min Q'(s, a)
+  − min Q'(s, π(s)))), clipped at `max_weight`, on the squared error of tanh(mean) to a and on the
+  spread's likelihood of a (mean held fixed). The actor never leaves the data's actions; the critic
+  chooses among them. No BC term: with all weights equal the loss would be BC's, so it is its own name.
 - Behaviour cloning (`algo: bc`): the same actor, its deterministic action tanh(mean) fitted to the
   dataset actions by squared error (CORL's and d3rlpy's default BC).
 - `update` returns detached 0-dim tensors: no host-device sync per update; the runner reads them
@@ -171,11 +176,17 @@ def conservative_gap(q_sampled: torch.Tensor, log_density: torch.Tensor | None, 
     return (lse - q_data).mean(-1)
 
 
+def advantage_weights(adv: torch.Tensor, cfg: "CQLConfig") -> torch.Tensor:
+    """Advantage-weighted regression's weights exp(β·advantage), clipped at max_weight (IQL, CQL-AWR)."""
+    return torch.exp(cfg.beta * adv).clamp(max=cfg.max_weight)
+
+
 @dataclass(frozen=True)
 class CQLConfig:
     # cql: CQL(H), no BC term after the warm start; cql_bc: CQL with `bc_weight` × the BC term in the
-    # actor loss (reported as CQL+BC); bc: behaviour cloning; iql: mixline.algos.iql (keys below)
-    algo: Literal["cql", "cql_bc", "bc", "iql"] = "cql"
+    # actor loss (reported as CQL+BC); cql_awr: CQL's critics, the actor by advantage-weighted
+    # regression (CQL-AWR); bc: behaviour cloning; iql: mixline.algos.iql (keys below)
+    algo: Literal["cql", "cql_bc", "cql_awr", "bc", "iql"] = "cql"
     hidden: tuple[int, ...] = (256, 128, 64)  # REFERENCE §2 (SAC)
     actor_hidden: tuple[int, ...] = ()  # the actor's own sizes; () = `hidden` (the critics keep `hidden`)
     num_critics: int = 2
@@ -244,7 +255,8 @@ class CQLConfig:
     # γ/(1 − γ) × the task's per-step reward after success (the full task: its last stage offset)
     success: Literal["timeout", "absorbing"] = "timeout"
     max_grad_norm: float = 0.0  # 0 = no clipping
-    # IQL (algo: iql): V's expectile, the advantage weights' inverse temperature and their clip.
+    # IQL (algo: iql): V's expectile, the advantage weights' inverse temperature and their clip
+    # (β and the clip also CQL-AWR's).
     # The clip is 10 (CORL and d3rlpy: 100): on recipe seed 3's data a few critic errors took
     # weights to 100 and the batch's effective size to a fifth; clipped at 10 (with the cosine
     # actor rate) IQL went from 4% to 86% there (docs/notebook/2026-12-21.md, "IQL's actor rate")
@@ -259,8 +271,9 @@ class CQLConfig:
     awr_loss: Literal["log_prob", "mse"] = "mse"
     # the actor's learning rate over the run: "constant", or "cosine" from actor_lr to 0 at
     # run.updates (the IQL authors' schedule for the actor; the offline runner applies it); "auto":
-    # cosine for iql, constant for the others. On recipe seeds 2 and 3's data IQL at a constant
-    # rate scored 16% and 4% (docs/notebook/2026-12-21.md, "IQL's actor rate")
+    # cosine for iql and cql_awr (advantage-weighted extraction), constant for the others. On recipe
+    # seeds 2 and 3's data IQL at a constant rate scored 16% and 4% (docs/notebook/2026-12-21.md,
+    # "IQL's actor rate")
     actor_lr_schedule: Literal["auto", "constant", "cosine"] = "auto"
     # speed (results equal within floating-point tolerance: tests/test_offline.py)
     fused_optimizer: bool = False  # Adam's fused kernel for every network; false: PyTorch's per-parameter loop
@@ -303,7 +316,7 @@ class CQLConfig:
     def actor_schedule(self) -> str:
         """The actor's rate schedule, "auto" resolved."""
         if self.actor_lr_schedule == "auto":
-            return "cosine" if self.algo == "iql" else "constant"
+            return "cosine" if self.algo in ("iql", "cql_awr") else "constant"
         return self.actor_lr_schedule
 
     @property
@@ -393,6 +406,15 @@ class CQL:
         without bound, and a' ~ π(s') in the Bellman target would become random actions)."""
         return -self.actor.log_prob(obs, actions, edge=SPREAD_EDGE, fixed_mean=True, dist=dist).mean()
 
+    @torch.no_grad()
+    def advantages(self, obs: torch.Tensor, actions: torch.Tensor, dist=None) -> torch.Tensor:
+        """CQL-AWR's advantage of the data's actions over the policy's deterministic action (the one
+        the `mean` backup uses), by the target critics: min Q'(s, a) − min Q'(s, tanh(mean(s)))."""
+        mu = (dist if dist is not None else self._dist(obs))[0]
+        both = torch.stack([actions, torch.tanh(mu)], 1)  # (B, 2, A): one ensemble call
+        q = self._q_target(obs, both).min(0).values
+        return q[:, 0] - q[:, 1]
+
     def parameters(self) -> list[torch.Tensor]:
         """Every learned tensor (networks, target networks, temperatures): what ranks must agree on."""
         mods = [self.actor] + ([self.critic, self.critic_target] if self.cfg.algo != "bc" else [])
@@ -418,17 +440,27 @@ class CQL:
         warm = self.steps <= cfg.bc_steps
         if cfg.fresh_actor_optimizer and cfg.bc_steps and self.steps == cfg.bc_steps + 1:
             self.actor_opt.state.clear()  # Adam's moments and step count restart with the new objective
-        dist = self._dist(obs, std_head_only=True) if warm and cfg.warm_start_spread == "head" else self._dist(obs)
+        # with warm_start_spread head a spread likelihood (the warm start's, CQL-AWR's) trains the
+        # log-std's columns only: the trunk's features reach them detached
+        head = cfg.warm_start_spread == "head" and (warm or cfg.algo == "cql_awr")
+        dist = self._dist(obs, std_head_only=True) if head else self._dist(obs)
         pi, logp = self.actor.sample(obs, dist=dist)
         if warm:
             actor_loss = self.bc_loss(obs, act, dist) + self.spread_loss(obs, act, dist)
+        elif cfg.algo == "cql_awr":
+            adv = self.advantages(obs, act, dist)
+            weight = advantage_weights(adv, cfg)
+            fit = ((torch.tanh(dist[0]) - act) ** 2).sum(-1)
+            spread = -self.actor.log_prob(obs, act, edge=SPREAD_EDGE, fixed_mean=True, dist=dist)
+            actor_loss = (weight * (fit + spread)).mean()
         else:
             q_pi = self._q(obs, pi).min(0).values
             actor_loss = (alpha * logp - q_pi).mean() / q_pi.abs().mean().detach().clamp_min(1e-3)
             if cfg.algo == "cql_bc":
                 actor_loss = actor_loss + cfg.bc_weight * self.bc_loss(obs, act, dist)
         self._step(self.actor_opt, actor_loss, self.actor.parameters())
-        if self.steps > cfg.bc_steps and cfg.alpha_lr > 0:  # the warm start has no entropy term: α waits for it
+        # the warm start has no entropy term: α waits for it; CQL-AWR's actor loss has none at all
+        if self.steps > cfg.bc_steps and cfg.alpha_lr > 0 and cfg.algo != "cql_awr":
             alpha_loss = -(self.log_alpha * (logp.detach() - self.action_dim)).mean()  # target entropy -A
             self._step(self.alpha_opt, alpha_loss, [self.log_alpha])
 
@@ -484,6 +516,10 @@ class CQL:
                  "q/target_mean": target.mean(), "sac/entropy": -logp.mean()}
         if cfg.action_gradient_penalty:
             stats["cql/action_slope"] = slope
+        if cfg.algo == "cql_awr" and not warm:
+            stats.update({"awr/advantage_mean": adv.mean(), "awr/weight_mean": weight.mean(),
+                          "awr/weight_max": weight.max(),
+                          "awr/weight_clipped": (weight >= cfg.max_weight).float().mean()})
         return {k: v.detach() for k, v in stats.items()}
 
 

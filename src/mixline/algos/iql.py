@@ -20,7 +20,7 @@ import math
 
 import torch
 
-from mixline.algos.cql import CQLConfig, adam, build_actor, build_critics, compiled, gradient_step
+from mixline.algos.cql import CQLConfig, adam, advantage_weights, build_actor, build_critics, compiled, gradient_step
 from mixline.algos.networks import mlp
 from mixline.algos.normalizer import RunningNorm
 
@@ -83,10 +83,6 @@ class IQL:
         z = (actions - torch.tanh(mu)) * torch.exp(-log_std)
         return (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
-    def weights(self, adv: torch.Tensor) -> torch.Tensor:
-        """The policy extraction's weights exp(β·advantage), clipped at max_weight."""
-        return torch.exp(self.cfg.beta * adv).clamp(max=self.cfg.max_weight)
-
     @torch.no_grad()
     def advantages(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """min_k Q'_k(s, a) − V(s) with the current networks (the update weighs the data's actions
@@ -118,7 +114,7 @@ class IQL:
 
         # policy: advantage-weighted regression on the dataset actions
         adv = q_target - v.detach()
-        weight = self.weights(adv)
+        weight = advantage_weights(adv, cfg)
         if cfg.awr_loss == "mse":
             actor_loss = (weight * ((torch.tanh(self._dist(obs)[0]) - act) ** 2).sum(-1)).mean()
         else:

@@ -177,8 +177,8 @@ def _run_ppo(args, log) -> int:
 
 def _run_cql(args, log) -> int:
     algos = tuple(a.strip() for a in args.algos.split(",") if a.strip())
-    if not algos or set(algos) - {"cql", "cql_bc", "iql", "bc"}:
-        raise ConfigError(f"--algos takes cql, cql_bc, iql and/or bc, got {args.algos!r}")
+    if not algos or set(algos) - {"cql", "cql_bc", "cql_awr", "iql", "bc"}:
+        raise ConfigError(f"--algos takes cql, cql_bc, cql_awr, iql and/or bc, got {args.algos!r}")
     if args.seconds <= 0 or args.repeats < 1 or args.warmup < 0 or any(t < 1 for t in args.threads):
         raise ConfigError("--seconds must be > 0, --repeats and --threads >= 1, --warmup >= 0")
     from mixline.bench.cql_update import format_against, format_table, run_against, run_benchmark

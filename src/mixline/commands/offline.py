@@ -18,7 +18,8 @@ def add_parser(subparsers) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--dataset", default=None, help="dataset folder (from mixline collect)")
     p.add_argument("--algo", choices=ALGOS, default="cql",
-                   help="cql: CQL(H) on SAC; cql_bc: CQL with a BC term (CQL+BC); iql: implicit Q-learning; "
+                   help="cql: CQL(H) on SAC; cql_bc: CQL with a BC term (CQL+BC); cql_awr: CQL's critics with an "
+                        "advantage-weighted actor (CQL-AWR); iql: implicit Q-learning; "
                         "bc: behaviour cloning; filtered_bc: BC on the successful episodes only")
     p.add_argument("--preset", default="cpu", help="mixline/configs/offline/<preset>.yaml or a YAML path")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE",

@@ -9,7 +9,8 @@ from mixline.data.atomic import atomic_write_text
 from mixline.report.curves import plot_runs, read_history, save_figure
 from mixline.workflows.offline import IMITATION
 
-ALGO_NAMES = {"cql": "CQL", "cql_bc": "CQL+BC (CQL with a BC term)", "iql": "IQL", "bc": "BC",
+ALGO_NAMES = {"cql": "CQL", "cql_bc": "CQL+BC (CQL with a BC term)",
+              "cql_awr": "CQL-AWR (CQL critics, advantage-weighted actor)", "iql": "IQL", "bc": "BC",
               "filtered_bc": "filtered BC (BC on the successful episodes)"}
 OFFLINE_SERIES = (("loss/bellman", "Bellman loss"), ("cql/gap", "CQL gap"), ("cql/alpha_prime", "α′"),
                   ("loss/actor", "actor loss"))
@@ -48,7 +49,7 @@ def write_report(pipe) -> Path:
             plots[s] = plot_runs({s: d}, out / f"curves_{s}.png", title=f"coffee/{s} (PPO, {r.train_preset})")
     if (out / "train" / "full_ppo" / "history.jsonl").is_file():
         plots["full_ppo"] = plot_runs({"PPO on coffee/full": out / "train" / "full_ppo"}, out / "curves_full_ppo.png")
-    for algo in ("cql", "cql_bc"):
+    for algo in ("cql", "cql_bc", "cql_awr"):
         if (out / "offline" / algo / "history.jsonl").is_file():
             plots[algo] = plot_offline(out / "offline" / algo, out / f"{algo}_losses.png")
     lines = [f"# Mixline run: {out}", "",

@@ -201,10 +201,11 @@ class OfflineRunner:
         for group in self.algo.actor_opt.param_groups:
             group["lr"] = lr
 
-    def _record(self, sums: dict, n: int, dt: float) -> dict:
-        """The interval's mean update statistics, plus the critic diagnostics when they are due."""
+    def _record(self, sums: dict, counts: dict, n: int, dt: float) -> dict:
+        """The interval's mean update statistics (each over the updates that returned it: some
+        start only after the warm start), plus the critic diagnostics when they are due."""
         rec = {"update": self.steps, "elapsed_s": round(self.elapsed_s, 3),
-               **{k: float(v) / n for k, v in sums.items()}, "perf/updates_per_s": n / dt if dt > 0 else 0.0,
+               **{k: float(v) / counts[k] for k, v in sums.items()}, "perf/updates_per_s": n / dt if dt > 0 else 0.0,
                "lr/actor": self.algo.actor_opt.param_groups[0]["lr"]}
         if self.cfg.run.diag_every and self.steps % self.cfg.run.diag_every == 0:
             rec.update(diagnostics(self.algo, self.diag_batch))
@@ -218,6 +219,7 @@ class OfflineRunner:
             self.runlog.start(self.cfg.to_dict(), self.history)
         torch.set_num_threads(self.cfg.run.threads or torch.get_num_threads())
         sums: dict[str, torch.Tensor] = {}  # summed on the device; read once per log interval
+        counts: dict[str, int] = {}
         n, t_log = 0, time.perf_counter()
         reason = distributed.broadcast_object(self.done_reason())
         with stop_on_signals() as stop:
@@ -229,10 +231,11 @@ class OfflineRunner:
                     self.elapsed_s += time.perf_counter() - t0
                     for k, v in stats.items():
                         sums[k] = sums[k] + v if k in sums else v
+                        counts[k] = counts.get(k, 0) + 1
                     n += 1
                     if self.steps % self.cfg.run.log_every == 0:
-                        rec = self._record(sums, n, time.perf_counter() - t_log)
-                        sums, n, t_log = {}, 0, time.perf_counter()
+                        rec = self._record(sums, counts, n, time.perf_counter() - t_log)
+                        sums, counts, n, t_log = {}, {}, 0, time.perf_counter()
                         if progress is not None:
                             progress(rec)
                     if self.steps % self.cfg.run.checkpoint_every == 0:

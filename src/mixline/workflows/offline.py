@@ -1,7 +1,8 @@
 """Learn a policy offline from a dataset written by `collect_dataset`:
 `learn_offline(OfflineSpec(...)) -> OfflineResult`.
 
-Algorithms: CQL(H) on SAC (`cql`), CQL with a BC term (`cql_bc`), implicit Q-learning (`iql`),
+Algorithms: CQL(H) on SAC (`cql`), CQL with a BC term (`cql_bc`), CQL's critics with an
+advantage-weighted actor (`cql_awr`), implicit Q-learning (`iql`),
 behaviour cloning (`bc`) and filtered BC (`filtered_bc`: BC on the successful episodes only,
 `run.episodes=successful`), with the offline presets (mixline/configs/offline/) plus overrides.
 Observations are normalized by the dataset's statistics inside the policy; the deterministic
@@ -17,7 +18,7 @@ from pathlib import Path
 from mixline.config import ConfigError
 from mixline.workflows._log import progress_bar, stderr_log, train_to_end
 
-ALGOS = ("cql", "cql_bc", "iql", "bc", "filtered_bc")
+ALGOS = ("cql", "cql_bc", "cql_awr", "iql", "bc", "filtered_bc")
 IMITATION = ("bc", "filtered_bc")  # copy the data's actions: the baselines offline RL must beat
 # named variants of a learner: (its cql.algo, the overrides that make it)
 VARIANTS = {"filtered_bc": ("bc", ("run.episodes=successful",))}

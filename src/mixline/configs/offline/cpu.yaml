@@ -19,3 +19,13 @@ algos:
   cql:
     cql: {importance_sample: false, lagrange: false, min_q_weight: 1.0, bc_steps: 12000, bc_lr: 1.0e-3,
           actor_lr: 3.0e-5, warm_start_spread: head, compile: true, fused_optimizer: true}
+  # CQL-AWR: CQL's critics with the conservative term on throughout (the raw-Q logsumexp at a fixed
+  # weight 1, as `cql`), the actor by advantage-weighted regression on the data's actions from the
+  # 2k-update warm start on, at IQL's cosine actor rate (auto). Why: on dataset (iii) CQL+BC's
+  # critic (importance-sampled, Lagrange α′ down to 0.005) ranked the successful states far above
+  # the failed ones (AUC 0.93-0.96) while its BC term copied the mixture; CQL's (this critic form)
+  # inverted (0.11-0.38) once its actor had left the data, which its backups then followed. CQL-AWR's
+  # actor stays on the data. Both critic forms screened: docs/notebook/2026-12-24.md.
+  cql_awr:
+    cql: {importance_sample: false, lagrange: false, min_q_weight: 1.0, warm_start_spread: head,
+          compile: true, fused_optimizer: true}
