@@ -176,6 +176,12 @@ def conservative_gap(q_sampled: torch.Tensor, log_density: torch.Tensor | None, 
     return (lse - q_data).mean(-1)
 
 
+def action_error(mu: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Per sample, the squared error of the deterministic action tanh(mean) to the data's action,
+    summed over action dims: BC's loss, and the term advantage-weighted extraction weighs (B,)."""
+    return ((torch.tanh(mu) - actions) ** 2).sum(-1)
+
+
 def advantage_weights(adv: torch.Tensor, cfg: "CQLConfig") -> torch.Tensor:
     """Advantage-weighted regression's weights exp(β·advantage), clipped at max_weight (IQL, CQL-AWR)."""
     return torch.exp(cfg.beta * adv).clamp(max=cfg.max_weight)
@@ -398,7 +404,7 @@ class CQL:
         action dim. (The squashed log-likelihood is dominated by actions at the ±1 limits, whose
         pre-tanh values atanh(±1 ∓ ε) are outliers: it fits them and nothing else.)"""
         mu = dist[0] if dist is not None else self._dist(obs)[0]
-        return ((torch.tanh(mu) - actions) ** 2).sum(-1).mean()
+        return action_error(mu, actions).mean()
 
     def spread_loss(self, obs: torch.Tensor, actions: torch.Tensor, dist=None) -> torch.Tensor:
         """Negative log-likelihood of the dataset actions with the mean held fixed: fits only the
@@ -450,7 +456,7 @@ class CQL:
         elif cfg.algo == "cql_awr":
             adv = self.advantages(obs, act, dist)
             weight = advantage_weights(adv, cfg)
-            fit = ((torch.tanh(dist[0]) - act) ** 2).sum(-1)
+            fit = action_error(dist[0], act)
             spread = -self.actor.log_prob(obs, act, edge=SPREAD_EDGE, fixed_mean=True, dist=dist)
             actor_loss = (weight * (fit + spread)).mean()
         else:

@@ -20,7 +20,16 @@ import math
 
 import torch
 
-from mixline.algos.cql import CQLConfig, adam, advantage_weights, build_actor, build_critics, compiled, gradient_step
+from mixline.algos.cql import (
+    CQLConfig,
+    action_error,
+    adam,
+    advantage_weights,
+    build_actor,
+    build_critics,
+    compiled,
+    gradient_step,
+)
 from mixline.algos.networks import mlp
 from mixline.algos.normalizer import RunningNorm
 
@@ -116,7 +125,7 @@ class IQL:
         adv = q_target - v.detach()
         weight = advantage_weights(adv, cfg)
         if cfg.awr_loss == "mse":
-            actor_loss = (weight * ((torch.tanh(self._dist(obs)[0]) - act) ** 2).sum(-1)).mean()
+            actor_loss = (weight * action_error(self._dist(obs)[0], act)).mean()
         else:
             actor_loss = -(weight * self.log_prob(obs, act, self._dist(obs))).mean()
         self._step(self.actor_opt, actor_loss, self.actor.parameters())
