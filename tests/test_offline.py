@@ -589,6 +589,31 @@ def test_absorbing_success_makes_the_success_step_terminal_with_its_value():
     assert out["rewards"][[0, 2, 3, 4]].tolist() == [1, 1, 1, 1]
 
 
+def test_stage_rewards_pay_each_completed_stage_once_and_end_successful_episodes():
+    """cql.reward stages: a transition pays the stages it completes (stage is the stage reached
+    after the step), a success step at least 1, the success step is terminal; a failed episode
+    pays only the stages it completed, whatever the task's dense reward paid."""
+    from mixline.train.offline import stage_rewards
+    # episode 0: full task, reaches stages 1, 2 and done (success); episode 1: stops in stage 1;
+    # episode 2: a stage task (stage stays 0) that succeeds
+    flat = {"episode": np.array([0, 0, 0, 0, 0, 1, 1, 1, 2, 2]),
+            "stage": np.array([0, 1, 1, 2, 3, 0, 1, 1, 0, 0]),
+            "success": np.array([True] * 5 + [False] * 3 + [True] * 2),
+            "terminals": np.zeros(10, bool), "rewards": np.full(10, 50.0, np.float32)}
+    out = stage_rewards(flat)
+    assert out["rewards"].tolist() == [0, 1, 0, 1, 1, 0, 1, 0, 0, 1]
+    assert np.flatnonzero(out["terminals"]).tolist() == [4, 9]
+    assert out["rewards"].dtype == np.float32 and flat["rewards"][0] == 50.0  # the input is not changed
+
+
+def test_stage_rewards_exclude_the_absorbing_success_value():
+    from mixline.train.offline import make_offline_config
+    with pytest.raises(ConfigError, match="cql.reward.*cql.success"):
+        make_offline_config("ds", "smoke", ["cql.reward=stages", "cql.success=absorbing"])
+    with pytest.raises(ConfigError, match="'sparse' is not one of"):
+        make_offline_config("ds", "smoke", ["cql.reward=sparse"])
+
+
 def test_offline_cli_trains_iql_and_its_policy_evaluates_like_cqls(tmp_path, capsys):
     from mixline.cli import main
     from mixline.train.offline import load_offline_policy

@@ -3,7 +3,10 @@ of the dataset, per stage, the policy's deterministic action against the data's 
 `diagnostics`: action RMS, Q of the data's, the policy's and random actions, how often the policy's
 action is ranked above the data's, the success AUC), the RMS of the arm-joint and finger dims apart,
 and the Monte-Carlo discounted returns to set Q of the data's actions against; for IQL its
-advantages' spread, largest weight and the weights' effective batch fraction (ESS / n). A BC run:
+advantages' spread, largest weight, the weights' effective batch fraction (ESS / n), the ROC AUC with
+which the advantages rank the actions of successful episodes above those of failed ones, and the
+share of the weights' mass on successful episodes' transitions (filtered BC puts all of it there;
+uniform weights, BC, put their share of the transitions). A BC run:
 the action distances only (it has no critic).
 
     python tools/offline_diag.py OFFLINE_RUN [--dataset DIR] [--samples 4096] [--seed 0]
@@ -18,7 +21,7 @@ import torch
 
 from mixline.algos.cql import advantage_weights, make_offline_algo
 from mixline.data.dataset import dataset_meta, load_flat, open_dataset
-from mixline.train.offline import OfflineConfig, absorbing_success, diagnostics, load_offline
+from mixline.train.offline import OfflineConfig, diagnostics, learned_rewards, load_offline, roc_auc
 
 
 def discounted_returns(flat: dict, gamma: float) -> np.ndarray:
@@ -47,8 +50,7 @@ def main() -> None:
     algo.load_state_dict(ckpt["algo"])
     path = args.dataset or cfg.dataset
     flat = load_flat(path)
-    if cfg.cql.success == "absorbing":
-        flat = absorbing_success(flat, dataset_meta(open_dataset(path)), cfg.cql.gamma)
+    flat = learned_rewards(flat, dataset_meta(open_dataset(path)), cfg.cql)
     ret = discounted_returns(flat, cfg.cql.gamma) * cfg.cql.reward_scale
     rng = np.random.default_rng(args.seed)
     idx = rng.choice(len(flat["actions"]), size=min(args.samples, len(flat["actions"])), replace=False)
@@ -73,9 +75,12 @@ def main() -> None:
                         "mc_return_mean": float(ret[idx][m].mean())}
         if adv is not None:  # IQL, CQL-AWR: how far the advantage weights shrink the batch
             a, p = adv[torch.as_tensor(m)], cfg.cql.algo  # keys prefixed iql_ or cql_awr_
-            w = advantage_weights(a, cfg.cql)
+            w, won = advantage_weights(a, cfg.cql), batch["success"][torch.as_tensor(m)].bool()
             rows[str(k)].update({f"{p}_advantage_std": float(a.std()), f"{p}_weight_max": float(w.max()),
-                                 f"{p}_weight_ess": float(w.sum() ** 2 / (w**2).sum() / len(w))})
+                                 f"{p}_weight_ess": float(w.sum() ** 2 / (w**2).sum() / len(w)),
+                                 f"{p}_advantage_success_auc": roc_auc(a, won),
+                                 f"{p}_weight_share_successful": float(w[won].sum() / w.sum()),
+                                 "share_successful": float(won.float().mean())})
     print(json.dumps({"run": args.run, "algo": cfg.cql.algo, "success": cfg.cql.success, "updates": algo.steps,
                       "by_stage_reached": rows}, indent=1))
 

@@ -260,6 +260,14 @@ class CQLConfig:
     # current one; "absorbing" makes it terminal with the success state's value added exactly,
     # γ/(1 − γ) × the task's per-step reward after success (the full task: its last stage offset)
     success: Literal["timeout", "absorbing"] = "timeout"
+    # the reward the critics learn: "task" (the dataset's, the env's dense shaped reward) or
+    # "stages" (1 for each stage the transition completes, the success step terminal; nothing else:
+    # sparse progress, the regime of AntMaze where IQL extracts the good behaviour from mixed data).
+    # Why: on dataset (iii) the dense reward pays a failing stir nearly what success pays (the stage
+    # offsets are built so success is worth no more than the best step before it), and IQL's
+    # advantages ranked the failed episodes' stir actions above the successful ones' (AUC 0.26;
+    # docs/notebook/2026-12-24.md). reward_scale applies to both
+    reward: Literal["task", "stages"] = "task"
     max_grad_norm: float = 0.0  # 0 = no clipping
     # IQL (algo: iql): V's expectile, the advantage weights' inverse temperature and their clip
     # (β and the clip also CQL-AWR's).
@@ -306,6 +314,11 @@ class CQLConfig:
                 f"config keys 'cql.beta' must be >= 0 and 'cql.max_weight' > 0, got {self.beta}, {self.max_weight}")
         require(self.success in ("timeout", "absorbing"),
                 f"config key 'cql.success' must be timeout or absorbing, got {self.success!r}")
+        require(self.reward in ("task", "stages"),
+                f"config key 'cql.reward' must be task or stages, got {self.reward!r}")
+        require(not (self.reward == "stages" and self.success == "absorbing"),
+                "config keys 'cql.reward' stages and 'cql.success' absorbing exclude each other "
+                "(stages makes the success step terminal with nothing after it)")
         require(self.awr_loss in ("log_prob", "mse"),
                 f"config key 'cql.awr_loss' must be log_prob or mse, got {self.awr_loss!r}")
         require(self.actor_lr_schedule in ("auto", "constant", "cosine"),

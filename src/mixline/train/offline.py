@@ -120,8 +120,7 @@ class OfflineRunner:
         self.meta = dataset_meta(open_dataset(cfg.dataset))
         if cfg.run.episodes == "successful":
             flat = successful_episodes(flat, cfg.dataset)
-        if cfg.cql.success == "absorbing":
-            flat = absorbing_success(flat, self.meta, cfg.cql.gamma)
+        flat = learned_rewards(flat, self.meta, cfg.cql)
         self.device = learner_device(cfg.run.device)
         self.data = {k: torch.as_tensor(flat[k]).to(self.device) for k in BATCH_KEYS}
         pick = np.random.default_rng(cfg.run.seed + 17).choice(len(flat["actions"]),
@@ -310,6 +309,30 @@ def successful_episodes(flat: dict, dataset) -> dict:
     if not keep.any():
         raise ConfigError(f"dataset {dataset} has no successful episode (run.episodes=successful keeps nothing)")
     return {k: v[keep] for k, v in flat.items()}
+
+
+def learned_rewards(flat: dict, meta: dict, cfg: CQLConfig) -> dict:
+    """`flat` with the rewards and terminals the critics learn from (`cql.reward`, `cql.success`)."""
+    if cfg.reward == "stages":
+        return stage_rewards(flat)
+    return absorbing_success(flat, meta, cfg.gamma) if cfg.success == "absorbing" else flat
+
+
+def stage_rewards(flat: dict) -> dict:
+    """`flat` with sparse progress rewards: each transition pays the number of stages it completes
+    (`stage` is the stage reached after the step; the full task's success step reaches "done"), an
+    episode's success step at least 1 (a stage task's stage index stays 0), and the success step is
+    terminal."""
+    stage = flat["stage"].astype(np.int64)
+    starts = np.r_[True, flat["episode"][1:] != flat["episode"][:-1]]
+    before = np.where(starts, 0, np.r_[0, stage[:-1]])  # episodes start in stage 0 (coffee/full from home)
+    last_won = np.r_[starts[1:], True] & flat["success"]  # the last row of each successful episode
+    reward = np.maximum(stage - before, 0)
+    reward[last_won] = np.maximum(reward[last_won], 1)
+    out = dict(flat)
+    out["rewards"] = reward.astype(flat["rewards"].dtype)
+    out["terminals"] = flat["terminals"] | last_won
+    return out
 
 
 def absorbing_success(flat: dict, meta: dict, gamma: float) -> dict:
