@@ -119,15 +119,20 @@ def test_seeds_start_where_asked_and_the_json_lists_every_run(tmp_path):
 def test_the_json_summary_gives_each_arm_its_interval_and_welch_tests_between_arms():
     from mixline.report.ablation import success_summary
     hit = {"env_steps": 100, "wall_s": 60.0}
-    rows = [{"task": "t", "arm": arm, "success": x, "reached_90": hit if x and x >= 0.9 else None}
-            for arm, xs in (("hold", (0.5, 0.7, 0.9)), ("lock", (0.2, 0.2)), ("none", (0.2, 0.2, None))) for x in xs]
+    rows = [{"task": "t", "arm": arm, "success": x, "reached_90": hit if x and x >= 0.9 else None,
+             "env_steps": 1000 * (i + 1) if arm == "hold" else 500}
+            for arm, xs in (("hold", (0.5, 0.7, 0.9)), ("lock", (0.2, 0.2)), ("none", (0.2, 0.2, None)))
+            for i, x in enumerate(xs)]
     out = success_summary(rows)
     hold = out["summary"]["t"]["hold"]
     assert hold["mean"] == pytest.approx(0.7) and hold["ci95"] == pytest.approx([0.2032, 1.0], abs=1e-4)
     assert hold["reached_90"] == {"runs": 1, "of": 3, "env_steps_mean": 100.0, "wall_s_mean": 60.0}
     assert out["summary"]["t"]["lock"]["reached_90"]["env_steps_mean"] is None
     assert out["summary"]["t"]["none"]["per_seed"] == [0.2, 0.2]  # a run not yet evaluated is left out
-    tests = {t["arms"]: t for t in out["tests"]}
+    assert hold["env_steps_mean"] == 2000 and out["summary"]["t"]["none"]["env_steps_mean"] == 500
+    steps = {t["arms"]: t for t in out["tests"] if t["metric"] == "env_steps"}
+    assert steps["lock − hold"]["difference"] == -1500 and steps["none − lock"]["p"] is None
+    tests = {t["arms"]: t for t in out["tests"] if t["metric"] == "success"}
     assert set(tests) == {"lock − hold", "none − hold", "none − lock"}
     assert tests["lock − hold"]["difference"] == pytest.approx(-0.5) and 0 < tests["lock − hold"]["p"] < 0.1
     assert tests["none − lock"]["t"] is None and tests["none − lock"]["difference"] == 0  # no spread in either

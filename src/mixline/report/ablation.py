@@ -195,32 +195,38 @@ def _differences(runs: dict, metrics: dict, finals_of: dict) -> list[str]:
 
 def success_summary(rows: list[dict]) -> dict:
     """From `runs_json` rows: per task and arm the final evaluations' success (mean, 95% interval,
-    per seed) and how many runs reached 90% held-out success (their mean env steps and wall-clock
-    then), and Welch's test of every arm against every earlier one (both >= 2 evaluated seeds; t
-    and p None where neither arm has spread)."""
+    per seed), the env steps the runs took to their stop, and how many runs reached 90% held-out
+    success (their mean env steps and wall-clock then); Welch's test of every arm against every
+    earlier one (both >= 2 evaluated seeds; t and p None where neither arm has spread) on the
+    success (`metric` "success") and on the env steps to the stop ("env_steps": with a stop on the
+    evaluation target, the cost of getting there)."""
     by: dict = {}
-    reached: dict = {}
     for r in rows:
         if r["success"] is not None:
-            by.setdefault(r["task"], {}).setdefault(r["arm"], []).append(r["success"])
-            reached.setdefault((r["task"], r["arm"]), []).append(r.get("reached_90"))
+            by.setdefault(r["task"], {}).setdefault(r["arm"], []).append(r)
     summary, tests = {}, []
     for task, arms in by.items():
         summary[task] = {}
-        for arm, xs in arms.items():
+        for arm, rs in arms.items():
+            xs = [r["success"] for r in rs]
             m, lo, hi = mean_ci(xs, rate=True)
-            hits = [h for h in reached[task, arm] if h]
-            summary[task][arm] = {"mean": m, "ci95": [lo, hi], "per_seed": xs, "reached_90": {
+            hits = [r["reached_90"] for r in rs if r.get("reached_90")]
+            steps = [r.get("env_steps") for r in rs]
+            summary[task][arm] = {"mean": m, "ci95": [lo, hi], "per_seed": xs,
+                                  "env_steps_mean": float(np.mean(steps)) if None not in steps else None,
+                                  "reached_90": {
                 "runs": len(hits), "of": len(xs),
                 "env_steps_mean": float(np.mean([h["env_steps"] for h in hits])) if hits else None,
                 "wall_s_mean": float(np.mean([h["wall_s"] for h in hits])) if hits else None}}
         for base, arm in earlier_pairs(list(arms)):
-            a, b = arms[base], arms[arm]
-            if len(a) < 2 or len(b) < 2:
-                continue
-            t, df, p = welch(a, b)
-            tests.append({"task": task, "arms": f"{arm} − {base}", "difference": float(np.mean(b) - np.mean(a)),
-                          **({"t": None, "dof": None, "p": None} if math.isnan(t) else {"t": t, "dof": df, "p": p})})
+            for metric in ("success", "env_steps"):
+                a, b = ([r.get(metric) for r in arms[k]] for k in (base, arm))
+                if len(a) < 2 or len(b) < 2 or None in a + b:
+                    continue
+                t, df, p = welch(a, b)
+                tests.append({"task": task, "metric": metric, "arms": f"{arm} − {base}",
+                              "difference": float(np.mean(b) - np.mean(a)),
+                              **({"t": None, "dof": None, "p": None} if math.isnan(t) else {"t": t, "dof": df, "p": p})})
     return {"summary": summary, "tests": tests}
 
 
