@@ -44,7 +44,9 @@ def d3rlpy_config(algo: str, hidden: list[int]):
     if algo == "iql":
         return d3rlpy.algos.IQLConfig(actor_encoder_factory=enc, critic_encoder_factory=enc,
                                       value_encoder_factory=enc)
-    raise SystemExit(f"d3rlpy_crosscheck: unknown algorithm {algo!r} (cql, iql)")
+    if algo == "bc":  # a check of this script's evaluation path: d3rlpy's deterministic BC
+        return d3rlpy.algos.BCConfig(encoder_factory=enc)
+    raise SystemExit(f"d3rlpy_crosscheck: unknown algorithm {algo!r} (cql, iql, bc)")
 
 
 def mdp_dataset(flat: dict):
@@ -122,7 +124,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--dataset", required=True, help="a dataset folder written by mixline collect")
-    p.add_argument("--algos", default="iql,cql")
+    p.add_argument("--algos", default="iql,cql", help="of cql, iql and bc (d3rlpy's BC: a check of the evaluation)")
     p.add_argument("--updates", type=int, default=24000, help="d3rlpy's updates per learner (our cpu preset's)")
     p.add_argument("--timing-updates", type=int, default=300, help="updates timed per library and algorithm")
     p.add_argument("--seed", type=int, default=0)

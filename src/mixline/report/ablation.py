@@ -224,9 +224,9 @@ def success_summary(rows: list[dict]) -> dict:
                 if len(a) < 2 or len(b) < 2 or None in a + b:
                     continue
                 t, df, p = welch(a, b)
+                stat = {"t": None, "dof": None, "p": None} if math.isnan(t) else {"t": t, "dof": df, "p": p}
                 tests.append({"task": task, "metric": metric, "arms": f"{arm} − {base}",
-                              "difference": float(np.mean(b) - np.mean(a)),
-                              **({"t": None, "dof": None, "p": None} if math.isnan(t) else {"t": t, "dof": df, "p": p})})
+                              "difference": float(np.mean(b) - np.mean(a)), **stat})
     return {"summary": summary, "tests": tests}
 
 
