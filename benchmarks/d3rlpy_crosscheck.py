@@ -34,18 +34,22 @@ from mixline.train import provenance
 from mixline.train.offline import make_offline_config
 
 
-def d3rlpy_config(algo: str, hidden: list[int]):
+def d3rlpy_config(algo: str, hidden: list[int], observation_scaler: str = "none"):
     """d3rlpy's config of `algo` at its defaults, every network with our hidden sizes (and d3rlpy's
-    ReLU: it has no ELU, our activation)."""
+    ReLU: it has no ELU, our activation); `observation_scaler` "standard": d3rlpy's standardisation
+    of the observations by the dataset's mean and std (ours always normalises; d3rlpy's default
+    does not)."""
     import d3rlpy
     enc = d3rlpy.models.VectorEncoderFactory(hidden_units=list(hidden))
+    scale = ({"observation_scaler": d3rlpy.preprocessing.StandardObservationScaler()}
+             if observation_scaler == "standard" else {})
     if algo == "cql":
-        return d3rlpy.algos.CQLConfig(actor_encoder_factory=enc, critic_encoder_factory=enc)
+        return d3rlpy.algos.CQLConfig(actor_encoder_factory=enc, critic_encoder_factory=enc, **scale)
     if algo == "iql":
         return d3rlpy.algos.IQLConfig(actor_encoder_factory=enc, critic_encoder_factory=enc,
-                                      value_encoder_factory=enc)
+                                      value_encoder_factory=enc, **scale)
     if algo == "bc":  # a check of this script's evaluation path: d3rlpy's deterministic BC
-        return d3rlpy.algos.BCConfig(encoder_factory=enc)
+        return d3rlpy.algos.BCConfig(encoder_factory=enc, **scale)
     raise SystemExit(f"d3rlpy_crosscheck: unknown algorithm {algo!r} (cql, iql, bc)")
 
 
@@ -134,6 +138,8 @@ def main(argv=None) -> int:
     p.add_argument("--ours-set", dest="ours_sets", action="append", default=[], metavar="cql.KEY=VALUE",
                    help="our learner's overrides for its timing (e.g. cql.compile=true: the same learning "
                         "within float32 rounding, tests/test_offline.py)")
+    p.add_argument("--observation-scaler", choices=("none", "standard"), default="none",
+                   help="d3rlpy's observation scaler (none: its default)")
     p.add_argument("--json", default=None, help="write the result here (atomically)")
     args = p.parse_args(argv)
     try:
@@ -153,12 +159,12 @@ def main(argv=None) -> int:
     out = {"command": " ".join(["python", *sys.argv]), "dataset": args.dataset, "transitions": len(flat["actions"]),
            "d3rlpy": d3rlpy.__version__, "updates": args.updates, "seed": args.seed, "episodes": args.episodes,
            "eval_seed": args.eval_seed, "threads": args.threads, "hidden": list(ours.hidden),
-           "ours_sets": args.ours_sets,
+           "ours_sets": args.ours_sets, "observation_scaler": args.observation_scaler,
            "activation": {"ours": ours.activation, "d3rlpy": "relu"}, "machine": machine_info(),
            "provenance": provenance.current(), "results": {}}
     for algo in args.algos.split(","):
         d3rlpy.seed(args.seed)
-        cfg = d3rlpy_config(algo, ours.hidden)
+        cfg = d3rlpy_config(algo, ours.hidden, args.observation_scaler)
         learner = cfg.create(device="cpu:0")
         learner.build_with_dataset(data)
         # the rates, side by side: theirs, ours, theirs again (the VM's speed drifts)
