@@ -140,6 +140,8 @@ def main(argv=None) -> int:
                         "within float32 rounding, tests/test_offline.py)")
     p.add_argument("--observation-scaler", choices=("none", "standard"), default="none",
                    help="d3rlpy's observation scaler (none: its default)")
+    p.add_argument("--timing-only", action="store_true",
+                   help="time the update rates only (no training past the timing windows, no evaluation)")
     p.add_argument("--json", default=None, help="write the result here (atomically)")
     args = p.parse_args(argv)
     try:
@@ -171,12 +173,13 @@ def main(argv=None) -> int:
         theirs = [args.timing_updates / fit_quietly(learner, data, args.timing_updates)]
         mine = our_rate(algo, flat, args.dataset, args.timing_updates, args.seed, args.ours_sets)
         theirs.append(args.timing_updates / fit_quietly(learner, data, args.timing_updates))
-        rest = args.updates - 2 * args.timing_updates
+        rest = 0 if args.timing_only else args.updates - 2 * args.timing_updates
         print(f"{algo}: d3rlpy {theirs[0]:.1f}/{theirs[1]:.1f} updates/s, ours {mine:.1f}; training {rest} more",
               file=sys.stderr)
         train_s = fit_quietly(learner, data, rest) if rest > 0 else 0.0
-        result = evaluate(learner, meta, args.episodes, args.eval_seed)
-        print(f"{algo}: d3rlpy {result['successes']}/{result['episodes']}", file=sys.stderr)
+        result = None if args.timing_only else evaluate(learner, meta, args.episodes, args.eval_seed)
+        if result is not None:
+            print(f"{algo}: d3rlpy {result['successes']}/{result['episodes']}", file=sys.stderr)
         out["results"][algo] = {
             "config": json.loads(cfg.serialize()),  # d3rlpy's own record of the config it ran
             "d3rlpy_updates_per_s": [round(r, 2) for r in theirs], "ours_updates_per_s": round(mine, 2),
