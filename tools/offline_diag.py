@@ -81,7 +81,8 @@ def main() -> None:
                                  f"{p}_advantage_success_auc": roc_auc(a, won),
                                  f"{p}_weight_share_successful": float(w[won].sum() / w.sum()),
                                  "share_successful": float(won.float().mean())})
-    print(json.dumps({"run": args.run, "algo": cfg.cql.algo, "success": cfg.cql.success, "updates": algo.steps,
+    print(json.dumps({"run": args.run, "algo": cfg.cql.algo, "success": cfg.cql.success, "reward": cfg.cql.reward,
+                      "updates": algo.steps,
                       "by_stage_reached": rows}, indent=1))
 
 

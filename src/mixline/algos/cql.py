@@ -187,6 +187,12 @@ def advantage_weights(adv: torch.Tensor, cfg: "CQLConfig") -> torch.Tensor:
     return torch.exp(cfg.beta * adv).clamp(max=cfg.max_weight)
 
 
+def weight_stats(prefix: str, adv: torch.Tensor, weight: torch.Tensor, max_weight: float) -> dict:
+    """What advantage-weighted extraction logs per update (IQL's `iql/`, CQL-AWR's `awr/`)."""
+    return {f"{prefix}/advantage_mean": adv.mean(), f"{prefix}/weight_mean": weight.mean(),
+            f"{prefix}/weight_max": weight.max(), f"{prefix}/weight_clipped": (weight >= max_weight).float().mean()}
+
+
 @dataclass(frozen=True)
 class CQLConfig:
     # cql: CQL(H), no BC term after the warm start; cql_bc: CQL with `bc_weight` × the BC term in the
@@ -536,9 +542,7 @@ class CQL:
         if cfg.action_gradient_penalty:
             stats["cql/action_slope"] = slope
         if cfg.algo == "cql_awr" and not warm:
-            stats.update({"awr/advantage_mean": adv.mean(), "awr/weight_mean": weight.mean(),
-                          "awr/weight_max": weight.max(),
-                          "awr/weight_clipped": (weight >= cfg.max_weight).float().mean()})
+            stats.update(weight_stats("awr", adv, weight, cfg.max_weight))
         return {k: v.detach() for k, v in stats.items()}
 
 

@@ -29,6 +29,7 @@ from mixline.algos.cql import (
     build_critics,
     compiled,
     gradient_step,
+    weight_stats,
 )
 from mixline.algos.networks import mlp
 from mixline.algos.normalizer import RunningNorm
@@ -134,6 +135,5 @@ class IQL:
             torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
         stats = {"loss/actor": actor_loss, "loss/bellman": bellman, "loss/value": value_loss,
                  "q/data_mean": q_data[0].mean(), "q/target_mean": target.mean(), "iql/v_mean": v.mean(),
-                 "iql/advantage_mean": adv.mean(), "iql/weight_mean": weight.mean(), "iql/weight_max": weight.max(),
-                 "iql/weight_clipped": (weight >= cfg.max_weight).float().mean()}
+                 **weight_stats("iql", adv, weight, cfg.max_weight)}
         return {k: v.detach() for k, v in stats.items()}

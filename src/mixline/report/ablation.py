@@ -212,12 +212,11 @@ def success_summary(rows: list[dict]) -> dict:
             m, lo, hi = mean_ci(xs, rate=True)
             hits = [r["reached_90"] for r in rs if r.get("reached_90")]
             steps = [r.get("env_steps") for r in rs]
-            summary[task][arm] = {"mean": m, "ci95": [lo, hi], "per_seed": xs,
-                                  "env_steps_mean": float(np.mean(steps)) if None not in steps else None,
-                                  "reached_90": {
-                "runs": len(hits), "of": len(xs),
-                "env_steps_mean": float(np.mean([h["env_steps"] for h in hits])) if hits else None,
-                "wall_s_mean": float(np.mean([h["wall_s"] for h in hits])) if hits else None}}
+            reached = {"runs": len(hits), "of": len(xs),
+                       "env_steps_mean": float(np.mean([h["env_steps"] for h in hits])) if hits else None,
+                       "wall_s_mean": float(np.mean([h["wall_s"] for h in hits])) if hits else None}
+            summary[task][arm] = {"mean": m, "ci95": [lo, hi], "per_seed": xs, "reached_90": reached,
+                                  "env_steps_mean": float(np.mean(steps)) if None not in steps else None}
         for base, arm in earlier_pairs(list(arms)):
             for metric in ("success", "env_steps"):
                 a, b = ([r.get(metric) for r in arms[k]] for k in (base, arm))
