@@ -10,10 +10,11 @@ with mixline and the optional extra `d3rlpy`):
         --json docs/results/offline-d3rlpy.json
 
 Our success on the same data comes from `mixline compare` (docs/results/offline-compare-chained.json);
-this script trains d3rlpy's learners only (one seed each; --algos, --updates) and times ours for
---timing-updates updates beside them. Defaults kept: no observation or reward scaling (ours
-normalizes observations and scales rewards by cql.reward_scale), d3rlpy's learning rates, batch 256,
-CQL's conservative weight 5 with its Lagrange threshold 10, IQL's expectile 0.7, β 3, clip 100.
+this script trains d3rlpy's learners only (one seed each; --algos, --updates) and times ours in
+--timing-rounds windows of --timing-updates updates, interleaved with theirs. Defaults kept: no
+observation or reward scaling (ours normalizes observations and scales rewards by
+cql.reward_scale), d3rlpy's learning rates, batch 256, CQL's conservative weight 5 with its
+Lagrange threshold 10, IQL's expectile 0.7, β 3, clip 100.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import argparse
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +62,10 @@ def mdp_dataset(flat: dict):
                                      timeouts=flat["timeouts"].astype(np.float32))
 
 
+def d3rlpy_rate(learner, data, steps: int) -> float:
+    return steps / fit_quietly(learner, data, steps)
+
+
 def fit_quietly(learner, data, steps: int) -> float:
     """`steps` updates of d3rlpy's own training loop (its sampling included); wall seconds."""
     import d3rlpy
@@ -69,29 +75,44 @@ def fit_quietly(learner, data, steps: int) -> float:
     return time.perf_counter() - t0
 
 
-def our_rate(algo: str, flat: dict, dataset: str, steps: int, seed: int, sets: list[str]) -> float:
-    """Updates/s of our learner (cpu preset, with `sets`) on the same transitions, batches drawn as the
-    runner does."""
-    cfg = make_offline_config(dataset, "cpu", [*sets, f"cql.algo={algo}"]).cql
-    torch.manual_seed(seed)
-    data = {k: torch.as_tensor(flat[k]) for k in ("observations", "actions", "rewards", "next_observations",
-                                                  "terminals")}
-    learner = make_offline_algo(cfg, data["observations"].shape[1], data["actions"].shape[1])
-    learner.actor.obs_norm.update(data["observations"])
-    g = torch.Generator().manual_seed(seed + 1)
-    n = len(data["actions"])
+class OurUpdates:
+    """Our learner (cpu preset, with `sets`) on the same transitions, batches drawn as the runner does;
+    built and warmed up once (torch.compile's first calls), then timed window by window."""
 
-    def update():
-        idx = torch.randint(n, (cfg.batch_size,), generator=g)
-        return learner.update({k: v[idx] for k, v in data.items()})
+    def __init__(self, algo: str, flat: dict, dataset: str, seed: int, sets: list[str]):
+        self.cfg = make_offline_config(dataset, "cpu", [*sets, f"cql.algo={algo}"]).cql
+        torch.manual_seed(seed)
+        self.data = {k: torch.as_tensor(flat[k]) for k in ("observations", "actions", "rewards",
+                                                           "next_observations", "terminals")}
+        self.learner = make_offline_algo(self.cfg, self.data["observations"].shape[1],
+                                         self.data["actions"].shape[1])
+        self.learner.actor.obs_norm.update(self.data["observations"])
+        self.generator = torch.Generator().manual_seed(seed + 1)
+        self.rate(20)  # warm-up (first-call allocations, compilation)
 
-    for _ in range(20):  # warm-up (first-call allocations)
-        update()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        stats = update()
-    float(stats[next(iter(stats))])
-    return steps / (time.perf_counter() - t0)
+    def rate(self, steps: int) -> float:
+        """Updates/s over `steps` updates (the last update's statistics read, so none is pending)."""
+        n, t0 = len(self.data["actions"]), time.perf_counter()
+        for _ in range(steps):
+            idx = torch.randint(n, (self.cfg.batch_size,), generator=self.generator)
+            stats = self.learner.update({k: v[idx] for k, v in self.data.items()})
+        float(stats[next(iter(stats))])
+        return steps / (time.perf_counter() - t0)
+
+
+def interleaved_rates(theirs, ours, rounds: int) -> dict:
+    """Both libraries' rates in alternating windows, theirs first and last (d, o, d, o, ..., d): each
+    of our windows is compared with the mean of the two of theirs around it, and the ratio reported
+    is the median of those `rounds` ratios (the VM's speed drifts between windows)."""
+    d3, mine = [theirs()], []
+    for _ in range(rounds):
+        mine.append(ours())
+        d3.append(theirs())
+    ratios = [m / ((d3[i] + d3[i + 1]) / 2) for i, m in enumerate(mine)]
+    return {"d3rlpy_updates_per_s": [round(r, 2) for r in d3],
+            "ours_updates_per_s_windows": [round(r, 2) for r in mine],
+            "ours_updates_per_s": round(float(np.median(mine)), 2), "ratio_windows": [round(r, 3) for r in ratios],
+            "ours_over_d3rlpy": round(float(np.median(ratios)), 2)}
 
 
 class D3rlpyActor:
@@ -130,7 +151,9 @@ def main(argv=None) -> int:
     p.add_argument("--dataset", required=True, help="a dataset folder written by mixline collect")
     p.add_argument("--algos", default="iql,cql", help="of cql, iql and bc (d3rlpy's BC: a check of the evaluation)")
     p.add_argument("--updates", type=int, default=24000, help="d3rlpy's updates per learner (our cpu preset's)")
-    p.add_argument("--timing-updates", type=int, default=300, help="updates timed per library and algorithm")
+    p.add_argument("--timing-updates", type=int, default=300, help="updates per timing window")
+    p.add_argument("--timing-rounds", type=int, default=3,
+                   help="our timing windows, each between two of d3rlpy's (the ratio: their median)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=256)
     p.add_argument("--eval-seed", type=int, default=7001)
@@ -169,21 +192,21 @@ def main(argv=None) -> int:
         cfg = d3rlpy_config(algo, ours.hidden, args.observation_scaler)
         learner = cfg.create(device="cpu:0")
         learner.build_with_dataset(data)
-        # the rates, side by side: theirs, ours, theirs again (the VM's speed drifts)
-        theirs = [args.timing_updates / fit_quietly(learner, data, args.timing_updates)]
-        mine = our_rate(algo, flat, args.dataset, args.timing_updates, args.seed, args.ours_sets)
-        theirs.append(args.timing_updates / fit_quietly(learner, data, args.timing_updates))
-        rest = 0 if args.timing_only else args.updates - 2 * args.timing_updates
-        print(f"{algo}: d3rlpy {theirs[0]:.1f}/{theirs[1]:.1f} updates/s, ours {mine:.1f}; training {rest} more",
-              file=sys.stderr)
+        # the rates, side by side in alternating windows (the VM's speed drifts)
+        ours_rate = partial(OurUpdates(algo, flat, args.dataset, args.seed, args.ours_sets).rate, args.timing_updates)
+        rates = interleaved_rates(partial(d3rlpy_rate, learner, data, args.timing_updates), ours_rate,
+                                  args.timing_rounds)
+        del ours_rate  # its learner and data copy
+        rest = 0 if args.timing_only else args.updates - (args.timing_rounds + 1) * args.timing_updates
+        print(f"{algo}: d3rlpy {rates['d3rlpy_updates_per_s']} updates/s, ours {rates['ours_updates_per_s_windows']}, "
+              f"ratio {rates['ours_over_d3rlpy']}; training {rest} more", file=sys.stderr)
         train_s = fit_quietly(learner, data, rest) if rest > 0 else 0.0
         result = None if args.timing_only else evaluate(learner, meta, args.episodes, args.eval_seed)
         if result is not None:
             print(f"{algo}: d3rlpy {result['successes']}/{result['episodes']}", file=sys.stderr)
         out["results"][algo] = {
             "config": json.loads(cfg.serialize()),  # d3rlpy's own record of the config it ran
-            "d3rlpy_updates_per_s": [round(r, 2) for r in theirs], "ours_updates_per_s": round(mine, 2),
-            "ours_over_d3rlpy": round(mine / float(np.mean(theirs)), 2), "train_s": round(train_s, 1),
+            **rates, "train_s": round(train_s, 1),
             "evaluation": result}
         if args.json:  # after every algorithm: a crash keeps what was measured
             atomic_write_text(args.json, json.dumps(out, indent=2) + "\n")

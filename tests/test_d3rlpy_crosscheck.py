@@ -46,3 +46,15 @@ def test_without_d3rlpy_it_says_so_in_one_line(tmp_path):
     assert out.returncode == 2
     assert out.stderr.strip().splitlines() == [
         "d3rlpy_crosscheck: d3rlpy is not installed here (make d3rlpy; run with .venv-d3rlpy/bin/python)"]
+
+
+def test_interleaved_rates_compare_each_of_our_windows_with_the_two_of_theirs_around_it():
+    """theirs, ours, theirs, ...: a slow hour that halves both libraries in one window does not move
+    the ratio; the reported ratio is the median of the per-window ratios."""
+    mod = load_script()
+    theirs = iter([40.0, 40.0, 20.0, 20.0])  # the VM slows down after the second window
+    ours = iter([100.0, 60.0, 30.0])
+    r = mod.interleaved_rates(lambda: next(theirs), lambda: next(ours), rounds=3)
+    assert r["d3rlpy_updates_per_s"] == [40.0, 40.0, 20.0, 20.0]
+    assert r["ratio_windows"] == [2.5, 2.0, 1.5]
+    assert r["ours_over_d3rlpy"] == 2.0 and r["ours_updates_per_s"] == 60.0

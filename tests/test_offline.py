@@ -721,3 +721,27 @@ def test_action_gradient_penalty_flattens_q_at_the_data_actions():
     assert slopes[10.0] < 0.2 * slopes[0.0], slopes
     with pytest.raises(ConfigError, match="action_gradient_penalty"):
         CQLConfig(action_gradient_penalty=-1.0).validate()
+
+
+def test_one_backward_through_disjoint_losses_steps_each_network_as_its_own_step_would():
+    """joint_step (IQL's critics and actor): the sum of two disjoint networks' losses, one backward,
+    each optimizer stepped and each network clipped on its own, gives bit-identical parameters."""
+    from mixline.algos.cql import gradient_step, joint_step
+
+    def nets():
+        torch.manual_seed(0)
+        a, b = torch.nn.Linear(3, 4), torch.nn.Linear(3, 2)
+        return a, b, torch.optim.Adam(a.parameters(), lr=1e-2), torch.optim.Adam(b.parameters(), lr=3e-3)
+
+    x = torch.randn(16, 3)
+    a, b, oa, ob = nets()
+    for _ in range(5):
+        gradient_step(oa, (a(x) ** 2).sum(), a.parameters(), max_grad_norm=0.5)
+        gradient_step(ob, (b(x) - 1).abs().mean(), b.parameters(), max_grad_norm=0.5)
+    ja, jb, joa, job = nets()
+    for _ in range(5):
+        joint_step((ja(x) ** 2).sum() + (jb(x) - 1).abs().mean(), [(joa, ja.parameters()), (job, jb.parameters())],
+                   max_grad_norm=0.5)
+    for p, q in zip([*a.parameters(), *b.parameters()], [*ja.parameters(), *jb.parameters()]):
+        assert torch.equal(p, q)
+    assert not torch.equal(nets()[0].weight, ja.weight)  # they moved

@@ -394,8 +394,13 @@ def test_the_papers_schedule_is_a_preset_key():
     assert names == ["spoon_grasp", "cup_grasp", "lift"]
     assert [p.measure for p in cfg.wait.phase_list] == ["grasped", "grasped", "subgoal"]
     assert [p.locked for p in cfg.wait.phase_list][:2] == ["hold", "play"]
+    assert [p.max_iterations for p in cfg.wait.phase_list] == [150, 150, 0]  # the last lasts to the end
+    longer = make_config("coffee/grasp_lift", "cpu", ["wait.schedule=paper", "wait.grasp_budget=600"])
+    assert [p.max_iterations for p in longer.wait.phase_list] == [600, 600, 0]
     with pytest.raises(ConfigError, match="wait.schedule"):
         make_config("coffee/grasp_lift", "cpu", ["wait.schedule=lock"])
+    with pytest.raises(ConfigError, match="wait.grasp_budget"):
+        make_config("coffee/grasp_lift", "cpu", ["wait.schedule=paper", "wait.grasp_budget=0"])
 
 
 def test_the_coffee_task_reports_each_arms_grasp_before_its_lift():

@@ -157,13 +157,22 @@ def action_slope(critic: QEnsemble, obs: torch.Tensor, actions: torch.Tensor,
 
 def gradient_step(opt, loss: torch.Tensor, params, max_grad_norm: float = 0.0) -> None:
     """One optimizer step on `loss` (gradients averaged over torchrun ranks, optionally clipped)."""
-    params = list(params)
-    opt.zero_grad(set_to_none=True)
+    joint_step(loss, [(opt, params)], max_grad_norm)
+
+
+def joint_step(loss: torch.Tensor, steps: list, max_grad_norm: float = 0.0) -> None:
+    """One backward through `loss`, then each (optimizer, its parameters)'s step, each network
+    clipped on its own: for losses of disjoint networks summed, the same steps as one
+    `gradient_step` each, with one pass of the autograd engine."""
+    steps = [(opt, list(params)) for opt, params in steps]
+    for opt, _ in steps:
+        opt.zero_grad(set_to_none=True)
     loss.backward()
-    distributed.average_gradients(params)  # torchrun: data-parallel over dataset shards
-    if max_grad_norm > 0:
-        nn.utils.clip_grad_norm_(params, max_grad_norm)
-    opt.step()
+    for opt, params in steps:
+        distributed.average_gradients(params)  # torchrun: data-parallel over dataset shards
+        if max_grad_norm > 0:
+            nn.utils.clip_grad_norm_(params, max_grad_norm)
+        opt.step()
 
 
 def conservative_gap(q_sampled: torch.Tensor, log_density: torch.Tensor | None, q_data: torch.Tensor,

@@ -29,6 +29,7 @@ from mixline.algos.cql import (
     build_critics,
     compiled,
     gradient_step,
+    joint_step,
     weight_stats,
 )
 from mixline.algos.networks import mlp
@@ -61,9 +62,10 @@ class IQL:
         self.critic, self.critic_target, self.critic_opt = build_critics(cfg, obs_dim, action_dim, self.actor.obs_norm)
         self.value = ValueNet(obs_dim, list(cfg.hidden), cfg.activation, self.actor.obs_norm).to(device)
         self.value_opt = adam(cfg, self.value.parameters(), cfg.critic_lr)
-        # what `update` calls (torch.compile'd with cql.compile; the modules stay eager)
-        self._dist, self._value = compiled(cfg, self.actor._dist), compiled(cfg, self.value)
-        self._q, self._q_target = compiled(cfg, self.critic), compiled(cfg, self.critic_target)
+        # what `update` calls: the two losses, each torch.compile'd whole with cql.compile (the
+        # modules stay eager)
+        self._value_loss = compiled(cfg, self.value_loss)
+        self._critic_and_actor_losses = compiled(cfg, self.critic_and_actor_losses)
         self.steps = 0
 
     # -- state ------------------------------------------------------------------------------
@@ -99,41 +101,44 @@ class IQL:
         by the same difference, with V before its own step)."""
         return self.critic_target(obs, actions).min(0).values - self.value(obs)
 
-    def _step(self, opt, loss, params) -> None:
-        gradient_step(opt, loss, params, self.cfg.max_grad_norm)
+    def value_loss(self, obs: torch.Tensor, act: torch.Tensor):
+        """(expectile loss of V(s) to min_k Q'_k(s, a) at the data's actions, that target, V(s))."""
+        with torch.no_grad():
+            q_target = self.critic_target(obs, act).min(0).values  # (B,)
+        v = self.value(obs)
+        return expectile_loss(q_target - v, self.cfg.expectile), q_target, v
+
+    def critic_and_actor_losses(self, b: dict[str, torch.Tensor], q_target: torch.Tensor, v: torch.Tensor):
+        """The critics' Bellman loss through V(s') (V after its own step: one-step backups, never
+        through an action the data do not hold) and the actor's advantage-weighted regression on
+        the data's actions, with A = q_target − V(s) before V's step. Disjoint networks: one backward."""
+        cfg, obs, act = self.cfg, b["observations"], b["actions"]
+        with torch.no_grad():
+            target = (b["rewards"] * cfg.reward_scale
+                      + cfg.gamma * (1.0 - b["terminals"].float()) * self.value(b["next_observations"]))
+        q_data = self.critic(obs, act)  # (E, B)
+        bellman = 0.5 * ((q_data - target) ** 2).mean(1).sum()
+        adv = q_target - v.detach()
+        weight = advantage_weights(adv, cfg)
+        dist = self.actor._dist(obs)
+        if cfg.awr_loss == "mse":
+            actor_loss = (weight * action_error(dist[0], act)).mean()
+        else:
+            actor_loss = -(weight * self.log_prob(obs, act, dist)).mean()
+        stats = {"loss/actor": actor_loss, "loss/bellman": bellman, "q/data_mean": q_data[0].mean(),
+                 "q/target_mean": target.mean(), **weight_stats("iql", adv, weight, cfg.max_weight)}
+        return bellman, actor_loss, stats
 
     def update(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         self.steps += 1
-        cfg = self.cfg
-        obs, act, nxt = b["observations"], b["actions"], b["next_observations"]
-        reward = b["rewards"] * cfg.reward_scale
+        clip = self.cfg.max_grad_norm
+        value_loss, q_target, v = self._value_loss(b["observations"], b["actions"])
+        gradient_step(self.value_opt, value_loss, self.value.parameters(), clip)
+        bellman, actor_loss, stats = self._critic_and_actor_losses(b, q_target, v)
+        joint_step(bellman + actor_loss, [(self.critic_opt, self.critic.parameters()),
+                                          (self.actor_opt, self.actor.parameters())], clip)
         with torch.no_grad():
-            q_target = self._q_target(obs, act).min(0).values  # (B,)
-
-        # value: the τ-expectile of the target critics at the data's actions
-        v = self._value(obs)
-        value_loss = expectile_loss(q_target - v, cfg.expectile)
-        self._step(self.value_opt, value_loss, self.value.parameters())
-
-        # critics: one-step backup through V(s'), never through an action the data do not hold
-        with torch.no_grad():
-            target = reward + cfg.gamma * (1.0 - b["terminals"].float()) * self._value(nxt)
-        q_data = self._q(obs, act)  # (E, B)
-        bellman = 0.5 * ((q_data - target) ** 2).mean(1).sum()
-        self._step(self.critic_opt, bellman, self.critic.parameters())
-
-        # policy: advantage-weighted regression on the dataset actions
-        adv = q_target - v.detach()
-        weight = advantage_weights(adv, cfg)
-        if cfg.awr_loss == "mse":
-            actor_loss = (weight * action_error(self._dist(obs)[0], act)).mean()
-        else:
-            actor_loss = -(weight * self.log_prob(obs, act, self._dist(obs))).mean()
-        self._step(self.actor_opt, actor_loss, self.actor.parameters())
-
-        with torch.no_grad():
-            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
-        stats = {"loss/actor": actor_loss, "loss/bellman": bellman, "loss/value": value_loss,
-                 "q/data_mean": q_data[0].mean(), "q/target_mean": target.mean(), "iql/v_mean": v.mean(),
-                 **weight_stats("iql", adv, weight, cfg.max_weight)}
-        return {k: v.detach() for k, v in stats.items()}
+            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()),
+                                 self.cfg.tau)
+        stats = {**stats, "loss/value": value_loss, "iql/v_mean": v.mean()}
+        return {k: s.detach() for k, s in stats.items()}

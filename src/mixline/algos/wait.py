@@ -78,9 +78,13 @@ class WaitConfig:
     hold: bool = True  # the in-episode wait rule (needs a task with per-arm sub-goals)
     window: int = 100  # finished episodes the phase success rate is measured over
     schedule: str = ""  # "paper": the paper's stage-1 phases (paper_phases), replacing `phases`
+    # the paper schedule's budget per grasp phase, in iterations (150 suits a warm start that already
+    # grasps; from a random policy each arm needs its own share of the stage's budget)
+    grasp_budget: int = 150
 
     def validate(self) -> None:
         require(self.window >= 1, f"config key 'wait.window' must be >= 1, got {self.window}")
+        require(self.grasp_budget >= 1, f"config key 'wait.grasp_budget' must be >= 1, got {self.grasp_budget}")
         require(self.schedule in ("", "paper"), f"config key 'wait.schedule' must be '' or paper, got "
                                                 f"{self.schedule!r}")
         for p in self.phases:
@@ -93,7 +97,7 @@ class WaitConfig:
 
     @property
     def phase_list(self) -> tuple[WaitPhase, ...]:
-        return paper_phases() if self.schedule == "paper" else self.phases
+        return paper_phases(grasp_budget=self.grasp_budget) if self.schedule == "paper" else self.phases
 
 
 class WaitSchedule:
