@@ -290,8 +290,8 @@ def test_eval_rows_only_where_every_run_of_the_task_was_evaluated(tmp_path):
 def test_heldout_reach_and_phase_history_from_a_runs_history(tmp_path):
     import json
 
-    from mixline.report.ablation import first_reaching, heldout_curve, phase_history, plot
-    rows = [{"iteration": i, "env_steps": 1000 * i, "elapsed_s": 2.0 * i,
+    from mixline.report.ablation import first_reaching, heldout_curve, phase_history, plot, trained_with
+    rows = [{"iteration": i, "env_steps": 1000 * i, "elapsed_s": 2.0 * i, "wait/phase_success": i / 10,
              "wait/phase_name": "spoon_grasp" if i < 3 else ("cup_grasp" if i < 5 else "lift")} for i in range(1, 9)]
     for i, s in ((2, 0.1), (4, 0.85), (6, 0.92), (8, 0.97)):
         rows[i - 1]["eval/success"] = s
@@ -304,5 +304,13 @@ def test_heldout_reach_and_phase_history_from_a_runs_history(tmp_path):
     assert first_reaching(d, 0.99) is None
     assert [p["phase"] for p in phase_history(d)] == ["spoon_grasp", "cup_grasp", "lift"]
     assert [p["iteration"] for p in phase_history(d)] == [1, 3, 5]
+    assert [p["success_at_end"] for p in phase_history(d)] == [0.2, 0.4, 0.8]  # each phase's last row
+    (d / "provenance.json").write_text(json.dumps([{"git_commit": "abc", "git_dirty": False, "argv": ["train"]},
+                                                   {"git_commit": "abd", "git_dirty": True, "argv": ["resume"]}]))
+    (d / "config.json").write_text(json.dumps({"run": {"max_minutes": 45.0}, "wait": {"schedule": "paper"},
+                                               "warm_start": {"episodes": 0}}))
+    record = trained_with(d)
+    assert [s["git_commit"] for s in record["starts"]] == ["abc", "abd"] and record["starts"][1]["git_dirty"]
+    assert (record["max_minutes"], record["wait"], record["warm_start_episodes"]) == (45.0, {"schedule": "paper"}, 0)
     png = plot({"coffee/grasp_lift": {"lock": [d]}}, tmp_path / "a.png")
     assert png.stat().st_size > 0

@@ -81,13 +81,30 @@ def first_reaching(run_dir, target: float) -> dict | None:
 
 
 def phase_history(run_dir) -> list[dict]:
-    """Wait-training phases in the order they ran: name, first iteration and env steps."""
+    """Wait-training phases in the order they ran: name, first iteration and env steps, and the
+    learning arms' phase success (`wait/phase_success`) at the phase's last iteration (what it
+    advanced on: compare with its threshold and budget)."""
     out: list[dict] = []
     for r in read_history(run_dir):
         name = r.get("wait/phase_name")
-        if name is not None and (not out or out[-1]["phase"] != name):
+        if name is None:
+            continue
+        if not out or out[-1]["phase"] != name:
             out.append({"phase": name, "iteration": r["iteration"], "env_steps": r["env_steps"]})
+        out[-1]["success_at_end"] = r.get("wait/phase_success")
     return out
+
+
+def trained_with(run_dir) -> dict:
+    """How a run was trained, from its own files: each start's commit, dirty flag and command line
+    (provenance.json: one entry per start, resumes included) and the settings an ablation varies."""
+    run_dir = Path(run_dir)
+    starts = json.loads((run_dir / "provenance.json").read_text()) if (run_dir / "provenance.json").is_file() else []
+    starts = [starts] if isinstance(starts, dict) else starts
+    cfg = json.loads((run_dir / "config.json").read_text()) if (run_dir / "config.json").is_file() else {}
+    return {"starts": [{k: p.get(k) for k in ("started_utc", "git_commit", "git_dirty", "argv")} for p in starts],
+            "max_minutes": cfg.get("run", {}).get("max_minutes"), "wait": cfg.get("wait"),
+            "warm_start_episodes": cfg.get("warm_start", {}).get("episodes")}
 
 
 def _evaluated(algos: dict) -> bool:

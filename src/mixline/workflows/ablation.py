@@ -124,6 +124,7 @@ def runs_json(runs: dict, spec: AblationSpec) -> dict:
         heldout_curve,
         phase_history,
         success_summary,
+        trained_with,
     )
     from mixline.train.provenance import current
     rows = []
@@ -143,7 +144,7 @@ def runs_json(runs: dict, spec: AblationSpec) -> dict:
                              "heldout_best": done.get("heldout_best"), "warm_start": done.get("warm_start"),
                              "heldout_curve": [[int(x), float(y)] for x, y in zip(*heldout_curve(d))],
                              "reached_90": first_reaching(d, 0.9), "phases": phase_history(d),
-                             "constraint": constraint_summary(d)})
+                             "constraint": constraint_summary(d), "trained_with": trained_with(d)})
     return {"command": spec.command, "preset": spec.preset, "provenance": current(),
             "runs": rows, **success_summary(rows)}
 
