@@ -295,13 +295,16 @@ def _lock_cfg(phases: list, iterations: int):
 
 def test_an_arm_locked_after_it_learned_stays_bit_identical(tmp_path):
     """The paper's order: x learns first, then x is locked while y learns. x's actor and log-std
-    must not move in y's phase, although Adam holds x's moments from its own phase."""
-    phases = [{"name": "x", "learn": ["x"], "max_iterations": 2}, {"name": "y", "learn": ["y"], "max_iterations": 3},
-              {"name": "xy", "learn": ["x", "y"]}]
+    must not move in y's phase, although Adam holds x's moments from its own phase. The shared
+    observation normalizer moves while y is held (its actions are zeroed) and waits while x plays its
+    frozen policy (new statistics would change what x does)."""
+    phases = [{"name": "x", "learn": ["x"], "max_iterations": 2},
+              {"name": "y", "learn": ["y"], "max_iterations": 3, "locked": "play"}, {"name": "xy", "learn": ["x", "y"]}]
     runner = OnPolicyRunner(_lock_cfg(phases, 6), tmp_path / "lock", env=ToyReach(16), writer=False)
     for _ in range(2):
         runner.train_iteration()
     assert runner.wait.phase_name == "y"
+    assert runner.model.obs_norm.count == 2 * 8 * 16  # two rollouts of 8 steps x 16 envs while y was held
     x_before = [p.detach().clone() for p in runner.model.actors[0].parameters()]
     y_before = [p.detach().clone() for p in runner.model.actors[1].parameters()]
     std_before = runner.model.log_std.detach().clone()

@@ -232,9 +232,12 @@ class OnPolicyRunner:
         stats = self.ppo.update(self.storage, adv, ret, self.generator, train_actor=train_actor,
                                 frozen=self.wait.frozen_columns)
         self.ppo.remember(self.storage.obs)  # CQL+PPO without a dataset: D = earlier rollouts
-        # a cloned actor keeps the input statistics it was fitted with, and a locked arm those of its
-        # own phase (the normalizer is shared: new statistics would change a frozen arm's behaviour)
-        if self.warm_start is None and not self.wait.frozen_groups:
+        # A cloned actor keeps the input statistics it was fitted with, and so does a locked arm that
+        # plays its frozen policy (the normalizer is shared: new statistics would change what it does).
+        # A held arm's actions are zeroed, so its phase moves them: kept at their initial statistics
+        # through the spoon arm's phase, from a random policy the spoon arm grasped in 2% of episodes
+        # after 600 iterations (seed 41, docs/notebook/2026-12-24.md).
+        if self.warm_start is None and self.wait.play_mask() is None:
             self.model.obs_norm.update(self.storage.obs)  # the next rollout and update see the new statistics
         t2 = time.perf_counter()
         self.iteration += 1
