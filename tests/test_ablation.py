@@ -314,3 +314,33 @@ def test_heldout_reach_and_phase_history_from_a_runs_history(tmp_path):
     assert (record["max_minutes"], record["wait"], record["warm_start_episodes"]) == (45.0, {"schedule": "paper"}, 0)
     png = plot({"coffee/grasp_lift": {"lock": [d]}}, tmp_path / "a.png")
     assert png.stat().st_size > 0
+
+
+def test_merging_per_seed_jsons_gives_what_one_command_over_both_seeds_gives(tmp_path, capsys):
+    """Seeds trained by separate commands (e.g. in different sessions) merge into the JSON one
+    command over all of them writes; a run found twice, an unknown arm or no --json is refused."""
+    import json
+    base = ["ablation", "--tasks", "coffee/grasp_lift", "--algos", "a=ppo,b=ppo", "--preset", "smoke", "--out",
+            str(tmp_path / "abl"), "--set", "run.num_envs=2", "--set", "run.max_iterations=2", "--set", "ppo.horizon=4",
+            "--eval-episodes", "2", "--quiet"]
+    assert main(base + ["--seeds", "2", "--first-seed", "7", "--json", str(tmp_path / "both.json")]) == 0
+    for s in (7, 8):  # finished runs are reported, not trained again
+        assert main(base + ["--seeds", "1", "--first-seed", str(s), "--json", str(tmp_path / f"s{s}.json")]) == 0
+    merged = tmp_path / "merged.json"
+    assert main(["ablation", "--merge", str(tmp_path / "s8.json"), "--merge", str(tmp_path / "s7.json"),
+                 "--json", str(merged)]) == 0
+    both, m = (json.loads(p.read_text()) for p in (tmp_path / "both.json", merged))
+    assert [(r["arm"], r["seed"]) for r in m["runs"]] == [("a", 7), ("a", 8), ("b", 7), ("b", 8)]
+    assert m["summary"] == both["summary"] and m["tests"] == both["tests"] and m["preset"] == "smoke"
+    assert [s["runs"] for s in m["merged_from"]] == [2, 2] and merged.with_suffix(".png").stat().st_size > 5_000
+    only = tmp_path / "only.json"
+    assert main(["ablation", "--merge", f"{tmp_path / 's7.json'}:b", "--json", str(only)]) == 0
+    assert [(r["arm"], r["seed"]) for r in json.loads(only.read_text())["runs"]] == [("b", 7)]
+    capsys.readouterr()
+    for bad, says in (([str(tmp_path / "s7.json"), str(tmp_path / "both.json")], "arm a seed 7 is in both"),
+                      ([f"{tmp_path / 's7.json'}:c"], "no run of arm(s) ['c']"),
+                      ([str(tmp_path / "abl" / "ablation.md")], "cannot read")):
+        assert main(["ablation", *(x for p in bad for x in ("--merge", p)), "--json", str(tmp_path / "x.json")]) == 2
+        assert says in capsys.readouterr().err
+    assert main(["ablation", "--merge", str(tmp_path / "s7.json")]) == 2
+    assert "needs --json" in capsys.readouterr().err

@@ -45,12 +45,23 @@ def add_parser(subparsers) -> None:
                    help="also write every run's figures (seed, evaluated success with its 95%% interval under "
                         "'success', iterations, env steps, wall-clock, rolling training success) with the code "
                         "version and machine to PATH")
+    p.add_argument("--merge", action="append", default=[], metavar="JSON[:ARM,ARM]",
+                   help="train nothing: merge the --json files of earlier ablations (optionally only the named arms' "
+                        "runs) into --json, the summary and tests recomputed over all runs, and draw their held-out "
+                        "curves next to it (.png)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
-    from mixline.workflows.ablation import AblationSpec, run_ablation
+    from mixline.config import ConfigError
+    from mixline.workflows.ablation import AblationSpec, merge_ablations, run_ablation
+    if args.merge:
+        if not args.json:
+            raise ConfigError("ablation --merge needs --json PATH (where the merged JSON goes)")
+        out = merge_ablations(args.merge, args.json, command="mixline " + " ".join(args.argv))
+        print(json.dumps({"json": args.json, "plot": out["plot"], "runs": len(out["runs"])}))
+        return 0
     res = run_ablation(AblationSpec(
         tasks=tuple(args.tasks.split(",")), arms=args.algos, seeds=args.seeds, first_seed=args.first_seed,
         preset=args.preset, sets=tuple(args.sets), task_sets=tuple(args.task_sets), arm_sets=tuple(args.arm_sets),

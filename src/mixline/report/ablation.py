@@ -128,22 +128,48 @@ def plot(runs: dict, out) -> Path:
             # held-out evaluations are few, and a run that stopped at its target keeps its last value)
             raw = key.endswith("rolling") or key == HELDOUT
             curves = [(x, y if raw else np.array(smooth(list(y)))) for x, y in (series(d, key) for d in dirs)]
-            curves = [c for c in curves if len(c[0])]
-            if not curves:
-                continue
-            end = max if key == HELDOUT else min
-            grid = np.linspace(0, end(c[0][-1] for c in curves), 100)
-            ys = np.stack([np.interp(grid, x, y) for x, y in curves])
-            m = ys.mean(0)
-            ax.plot(grid, m, color=f"C{k}", label=f"{algo} ({len(curves)} seeds)")
-            if len(curves) > 1:
-                half = T95.get(len(curves) - 1, 1.96) * ys.std(0, ddof=1) / math.sqrt(len(curves))
-                lo, hi = m - half, m + half
-                if any(r in key for r in RATE_KEYS):  # a rate's band within the values it can take
-                    lo, hi = lo.clip(0.0, 1.0), hi.clip(0.0, 1.0)
-                ax.fill_between(grid, lo, hi, color=f"C{k}", alpha=0.2)
+            _band(ax, curves, f"C{k}", algo, rate=any(r in key for r in RATE_KEYS), hold_last=key == HELDOUT)
         smoothed = not (key.endswith("rolling") or key == HELDOUT)
         ax.set(title=task, xlabel="env steps", ylabel=label + (" (20-it. mean)" if smoothed else ""))
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, out)
+
+
+def _band(ax, curves: list, color: str, name: str, rate: bool, hold_last: bool) -> None:
+    """The mean of per-seed (x, y) curves and its 95% t-band over seeds. `hold_last`: over the
+    longest run's steps, a shorter run keeping its last value (a run that stopped on its target);
+    otherwise over the shortest. A `rate`'s band stays within [0, 1]."""
+    curves = [c for c in curves if len(c[0])]
+    if not curves:
+        return
+    grid = np.linspace(0, (max if hold_last else min)(c[0][-1] for c in curves), 100)
+    ys = np.stack([np.interp(grid, x, y) for x, y in curves])
+    m = ys.mean(0)
+    ax.plot(grid, m, color=color, label=f"{name} ({len(curves)} seeds)")
+    if len(curves) > 1:
+        half = T95.get(len(curves) - 1, 1.96) * ys.std(0, ddof=1) / math.sqrt(len(curves))
+        lo, hi = m - half, m + half
+        if rate:
+            lo, hi = lo.clip(0.0, 1.0), hi.clip(0.0, 1.0)
+        ax.fill_between(grid, lo, hi, color=color, alpha=0.2)
+
+
+def plot_heldout_rows(rows: list[dict], out) -> Path:
+    """From `runs_json` rows (e.g. merged from several ablation JSONs): one panel per task, held-out
+    success against env steps, one line per arm with its 95% band over seeds."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        arms = list(dict.fromkeys(r["arm"] for r in rows if r["task"] == task))
+        for k, arm in enumerate(arms):
+            curves = [tuple(np.array(c, float).T) for r in rows
+                      if r["task"] == task and r["arm"] == arm and (c := r.get("heldout_curve"))]
+            _band(ax, curves, f"C{k}", arm, rate=True, hold_last=True)
+        ax.set(title=task, xlabel="env steps", ylabel="held-out success")
         ax.legend(fontsize=8)
     fig.tight_layout()
     return save_figure(fig, out)

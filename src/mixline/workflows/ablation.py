@@ -149,6 +149,49 @@ def runs_json(runs: dict, spec: AblationSpec) -> dict:
             "runs": rows, **success_summary(rows)}
 
 
+def merge_ablations(sources: list[str], json_path: str, command: str = "") -> dict:
+    """One ablation JSON from the `--json` files of several `mixline ablation` commands (e.g. seeds
+    trained in different sessions), each source `PATH` or `PATH:ARM,ARM` (only those arms' runs):
+    their runs, the success summary and Welch tests recomputed over all of them, and the held-out
+    curves drawn per arm next to it (`json_path` with .png). A (task, arm, seed) found twice is refused."""
+    from mixline.data.atomic import atomic_write_text
+    from mixline.report.ablation import plot_heldout_rows, success_summary
+    from mixline.train.provenance import current
+    rows, merged, seen = [], [], {}
+    for src in sources:
+        path, _, only = src.partition(":")
+        try:
+            d = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"ablation --merge: cannot read {path}: {e}") from None
+        if not isinstance(d, dict) or not isinstance(d.get("runs"), list):
+            raise ConfigError(f"ablation --merge: {path} is not an ablation JSON (no 'runs' list)")
+        arms = [a.strip() for a in only.split(",") if a.strip()]
+        missing = [a for a in arms if a not in {r.get("arm") for r in d["runs"]}]
+        if missing:
+            raise ConfigError(f"ablation --merge: {path} has no run of arm(s) {missing}")
+        taken = [r for r in d["runs"] if not arms or r.get("arm") in arms]
+        for r in taken:
+            key = (r.get("task"), r.get("arm"), r.get("seed"))
+            if key in seen:
+                raise ConfigError(f"ablation --merge: task {key[0]} arm {key[1]} seed {key[2]} is in both "
+                                  f"{seen[key]} and {path}")
+            seen[key] = path
+        rows += taken
+        merged.append({"path": path, "arms": arms or None, "runs": len(taken), "command": d.get("command"),
+                       "git_commit": d.get("provenance", {}).get("git_commit"), "preset": d.get("preset")})
+    if not rows:
+        raise ConfigError("ablation --merge: no runs in the files given")
+    tasks, arms = (list(dict.fromkeys(r[k] for r in rows)) for k in ("task", "arm"))
+    rows.sort(key=lambda r: (tasks.index(r["task"]), arms.index(r["arm"]), r.get("seed") or 0))
+    presets = sorted({str(m["preset"]) for m in merged})
+    out = {"command": command, "preset": presets[0] if len(presets) == 1 else presets, "provenance": current(),
+           "merged_from": merged, "runs": rows, **success_summary(rows)}
+    atomic_write_text(Path(json_path), json.dumps(out, indent=1) + "\n")
+    out["plot"] = str(plot_heldout_rows(rows, Path(json_path).with_suffix(".png")))
+    return out
+
+
 def parse_arms(spec: str) -> dict[str, str]:
     """{arm name: algo} from "ppo,ppo_cql,placebo=ppo_cql" (a bare ALGO is its own name)."""
     return parse_named(spec, ALGOS, "ablation --algos")
