@@ -100,6 +100,20 @@ def test_time_limit_truncates_and_auto_resets():
     env.close()
 
 
+def test_a_caller_can_end_chosen_episodes_as_time_outs():
+    """step(actions, truncate=mask): those episodes end after this step, truncated (bootstrapped
+    like a time-out), recorded and reset; the others run on."""
+    env = mixline.make_env("coffee/grasp_lift", num_envs=3, seed=0)
+    env.reset()
+    acts = rand_actions(3, 3)
+    env.step(acts[0])
+    obs, rew, term, trunc, info = env.step(acts[1], torch.tensor([False, True, False]))
+    assert trunc.tolist() == [False, True, False] and info["done"].tolist() == [False, True, False]
+    assert info["episode"]["env_ids"].tolist() == [1] and info["episode"]["length"].tolist() == [2]
+    assert env.episode_step.tolist() == [2, 0, 2]
+    env.close()
+
+
 def test_physics_state_round_trip_reproduces_the_future():
     a_env = mixline.make_env("coffee/grasp_lift", num_envs=2, seed=3)
     b_env = mixline.make_env("coffee/grasp_lift", num_envs=2, seed=99)

@@ -46,7 +46,7 @@ class ToyReach:
         self.generator = torch.Generator().manual_seed(seed)
         self.t = torch.zeros(num_envs, dtype=torch.long)
         self.ret = torch.zeros(num_envs)
-        self.infos = []
+        self.infos, self.truncates = [], []
 
     def _sample(self, n):
         return torch.rand((n, 4), generator=self.generator) * 2 - 1
@@ -57,7 +57,8 @@ class ToyReach:
         self.ret.zero_()
         return self.s.clone()
 
-    def step(self, a):
+    def step(self, a, truncate=None):
+        self.truncates.append(truncate)
         a = a.clamp(-1, 1)
         self.s[:, :2] += 0.2 * a
         d = torch.linalg.vector_norm(self.s[:, :2] - self.s[:, 2:], dim=1)
@@ -65,11 +66,12 @@ class ToyReach:
         self.t += 1
         self.ret += reward
         terminated = (self.s[:, :2].abs() > 2).any(1)
-        truncated = (self.t >= self.episode_length) & ~terminated
+        truncated = ((self.t >= self.episode_length) | (False if truncate is None else truncate)) & ~terminated
         done = terminated | truncated
         err = (self.s[:, :2] - self.s[:, 2:]).abs()
         split = -err * (d / err.sum(1).clamp_min(1e-9))[:, None]
-        info = {"reward_terms": {"distance": reward}, "done": done, "group_reward": split}
+        info = {"reward_terms": {"distance": reward}, "done": done, "group_reward": split,
+                "grasped": err < 0.3}  # per axis: on target (a stand-in for a per-arm grasp)
         obs = self.s.clone()
         if bool(done.any()):
             ids = torch.nonzero(done).squeeze(1)
@@ -291,6 +293,30 @@ def _lock_cfg(phases: list, iterations: int):
                                "ppo": {"hidden": [16], "horizon": 8, "epochs": 2, "minibatches": 2, "shared": False,
                                        "actor_per_arm": True, "lr": 3e-3},
                                "wait": {"phases": phases}})
+
+
+def test_end_on_goal_ends_a_phases_episodes_the_step_after_its_learning_arm_reaches_the_goal(tmp_path):
+    """wait.end_on_goal: in x's phase (measure: x on target) an episode ends, truncated, at the step
+    after x reached the goal; y's flag alone ends nothing, and the last phase ends nothing early."""
+    phases = [{"name": "x", "learn": ["x"], "max_iterations": 1, "measure": "grasped"},
+              {"name": "xy", "learn": ["x", "y"]}]
+    cfg = _lock_cfg(phases, 2)
+    cfg = dataclasses.replace(cfg, wait=dataclasses.replace(cfg.wait, end_on_goal=True))
+    env = ToyReach(16)
+    runner = OnPolicyRunner(cfg, tmp_path / "goal", env=env, writer=False)
+    rec = runner.train_iteration()
+    steps = env.infos[-8:]
+    ended = 0
+    for before, after, asked in zip(steps, steps[1:], env.truncates[-7:]):
+        goal = before["grasped"][:, 0] & ~before["done"]  # y's flag (column 1) is not x's phase goal
+        assert torch.equal(asked, goal) and after["done"][goal].all()  # ended at the next step
+        ended += int(goal.sum())
+    assert env.truncates[-8] is None  # a rollout's first step: nothing carried over from the last
+    assert ended > 0 and rec["wait/goal_ended_episodes"] == ended
+    assert runner.wait.phase_name == "xy"
+    runner.train_iteration()  # the last phase: no goal ends
+    assert all(t is None for t in env.truncates[-8:]) and runner.history[-1]["wait/goal_ended_episodes"] == 0
+    runner.close()
 
 
 def test_an_arm_locked_after_it_learned_stays_bit_identical(tmp_path):

@@ -15,6 +15,9 @@ its object lifted in hand) keeps still while another learning arm has not reache
 first arm to succeed does not wander off while the other catches up. Waiting dims are masked out of
 the loss like locked ones (the policy did not choose them).
 
+`end_on_goal`: a phase's episodes end once its learning arms reach its measure (not in the last
+phase).
+
 `mode: off` is the ablation: one phase with every arm learning and no in-episode rule.
 """
 from __future__ import annotations
@@ -81,6 +84,11 @@ class WaitConfig:
     # the paper schedule's budget per grasp phase, in iterations (150 suits a warm start that already
     # grasps; from a random policy each arm needs its own share of the stage's budget)
     grasp_budget: int = 150
+    # a phase's episodes end (truncated, so bootstrapped) at the step after its learning arms all
+    # reach its measure: an episode past the phase's goal teaches that phase nothing more, and ending
+    # it restarts the env (home or the start bank) sooner. Not in the last phase (task success ends
+    # those episodes, env.truncate_on_success)
+    end_on_goal: bool = False
 
     def validate(self) -> None:
         require(self.window >= 1, f"config key 'wait.window' must be >= 1, got {self.window}")
@@ -169,6 +177,14 @@ class WaitSchedule:
             active = active & ~(subgoal & others_busy)
         act = active.float() @ self.group_cols  # (N, A)
         return act, act * self.trainable
+
+    def goal_reached(self, info: dict) -> torch.Tensor | None:
+        """(N,) envs whose learning arms all hold the phase's measure now (`info[measure]`, the
+        envs just reset left out), for `end_on_goal` to end at the next step; None where it does not
+        apply (off, the last phase, a task without the flag)."""
+        if not self.cfg.end_on_goal or self.phase >= len(self.phases) - 1 or info.get(self.measure) is None:
+            return None
+        return info[self.measure][:, self.learning].all(1) & ~info["done"]
 
     # -- phase progress ---------------------------------------------------------------------
     def record(self, reached: torch.Tensor, success: torch.Tensor) -> None:

@@ -62,7 +62,9 @@ class BatchedEnv:
         return self._obs.clone()
 
     @torch.no_grad()  # nothing here is differentiated; skipping autograd bookkeeping is cheaper
-    def step(self, actions: torch.Tensor):
+    def step(self, actions: torch.Tensor, truncate: torch.Tensor | None = None):
+        """`truncate` (N,) bool: episodes the caller ends after this step (time-out semantics, e.g.
+        wait training's `end_on_goal`)."""
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
         actions = self._check_actions(actions)
@@ -77,6 +79,8 @@ class BatchedEnv:
         truncated = self.episode_step >= self.episode_length
         if res.truncated is not None:
             truncated = truncated | res.truncated
+        if truncate is not None:
+            truncated = truncated | truncate.to(truncated.device)
         truncated = truncated & ~terminated
         done = terminated | truncated
         info = {"reward_terms": res.terms, "success": res.success, "done": done, **res.extras,

@@ -160,6 +160,8 @@ class OnPolicyRunner:
         std = log_std.exp()
         play = self.wait.play_mask()  # locked arms that play their frozen policy's deterministic action
         measure = self.wait.measure  # the per-arm flag the phase's success counts
+        end = None  # envs whose phase goal holds: wait.end_on_goal ends their episodes at this step
+        goal_ends = 0
         for _ in range(cfg.horizon):
             act_mask, loss_mask = self.wait.masks(self.subgoal, n)
             mu, value = self._act(obs)
@@ -167,7 +169,7 @@ class OnPolicyRunner:
             log_prob = gaussian_log_prob(actions, mu, log_std, loss_mask, model.credit)
             applied = actions * act_mask if play is None else actions * act_mask + mu.clamp(-1.0, 1.0) * play
             t0 = time.perf_counter()
-            next_obs, reward, terminated, truncated, info = env.step(applied)
+            next_obs, reward, terminated, truncated, info = env.step(applied) if end is None else env.step(applied, end)
             sim_s += time.perf_counter() - t0
             reward = self._credited(reward, info) * cfg.reward_scale
             done = info["done"]
@@ -195,12 +197,16 @@ class OnPolicyRunner:
                     episodes["bank_start"].append(info["bank_start"][ids])
                 self.reached[ids] = False
             self.subgoal = current_subgoal(info)
+            if end is not None:
+                goal_ends += int((end & info["done"]).sum())
+            end = self.wait.goal_reached(info)
             obs = next_obs
         self.obs = obs
         last_values = self._act(obs)[1]
         ep = {k: torch.cat(v) for k, v in episodes.items() if v}
         steps = cfg.horizon * n
         return {"last_values": last_values, "episodes": ep, "sim_s": sim_s, "faults": faults, "measure": measure,
+                "goal_ends": goal_ends,
                 "terms": {k: float(v) / steps for k, v in term_sums.items()},
                 "failure_names": [k.split("/", 1)[1] for k in info if k.startswith("failure/")]}
 
@@ -267,6 +273,8 @@ class OnPolicyRunner:
         record["rollout/success_rolling"] = (sum(self.recent_success) / len(self.recent_success)
                                              if self.recent_success else 0.0)
         record["wait/phase_success"] = self.wait.success_rate
+        if self.cfg.wait.end_on_goal:
+            record["wait/goal_ended_episodes"] = ro["goal_ends"]  # home and bank starts
         record.update({f"reward/{k}": v for k, v in ro["terms"].items()})
         record.update(stats)
         record["ppo/std"] = self.model.std.mean().item()
