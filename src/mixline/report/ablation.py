@@ -136,10 +136,12 @@ def plot(runs: dict, out) -> Path:
     return save_figure(fig, out)
 
 
-def _band(ax, curves: list, color: str, name: str, rate: bool, hold_last: bool) -> None:
+def _band(ax, curves: list, color: str, name: str, rate: bool, hold_last: bool,
+          each: bool = False) -> None:
     """The mean of per-seed (x, y) curves and its 95% t-band over seeds. `hold_last`: over the
     longest run's steps, a shorter run keeping its last value (a run that stopped on its target);
-    otherwise over the shortest. A `rate`'s band stays within [0, 1]."""
+    otherwise over the shortest. A `rate`'s band stays within [0, 1]. `each`: also every seed's
+    own curve, thin (with 2-3 seeds the t-band alone is too wide to read)."""
     curves = [c for c in curves if len(c[0])]
     if not curves:
         return
@@ -147,6 +149,8 @@ def _band(ax, curves: list, color: str, name: str, rate: bool, hold_last: bool) 
     ys = np.stack([np.interp(grid, x, y) for x, y in curves])
     m = ys.mean(0)
     ax.plot(grid, m, color=color, label=f"{name} ({len(curves)} seeds)")
+    for x, y in curves if each and len(curves) > 1 else ():
+        ax.plot(x, y, color=color, linewidth=0.7, alpha=0.5)
     if len(curves) > 1:
         half = T95.get(len(curves) - 1, 1.96) * ys.std(0, ddof=1) / math.sqrt(len(curves))
         lo, hi = m - half, m + half
@@ -157,7 +161,7 @@ def _band(ax, curves: list, color: str, name: str, rate: bool, hold_last: bool) 
 
 def plot_heldout_rows(rows: list[dict], out) -> Path:
     """From `runs_json` rows (e.g. merged from several ablation JSONs): one panel per task, held-out
-    success against env steps, one line per arm with its 95% band over seeds."""
+    success against env steps, one line per arm with its 95% band over seeds and each seed's curve."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -168,7 +172,7 @@ def plot_heldout_rows(rows: list[dict], out) -> Path:
         for k, arm in enumerate(arms):
             curves = [tuple(np.array(c, float).T) for r in rows
                       if r["task"] == task and r["arm"] == arm and (c := r.get("heldout_curve"))]
-            _band(ax, curves, f"C{k}", arm, rate=True, hold_last=True)
+            _band(ax, curves, f"C{k}", arm, rate=True, hold_last=True, each=True)
         ax.set(title=task, xlabel="env steps", ylabel="held-out success")
         ax.legend(fontsize=8)
     fig.tight_layout()
