@@ -37,7 +37,7 @@ tasks:
     env: {<<: *coffee_env, w_grasp_pose: 4.0, w_lift: 10.0, auto_hold: true, state_bank_fraction: 0.5}
     # The hold rule (`wait.hold`), no locking. From this warm start the paper's lock schedule
     # (`--set wait.schedule=paper`), the hold rule and neither all reached 96.9-100% on seeds 31-33
-    # (Welch p >= 0.56); the hold rule reached 90% held-out first (docs/results/wait-ablation.json)
+    # (Welch p >= 0.56); the hold rule reached 90% held-out first (docs/results/wait-ablation-warm.json)
     wait: {phases: []}
     # The critic learns alone for the first 30 iterations, and the learning rate follows the KL
     # (target 0.008): with an untrained critic and the fixed rate (KL 0.03-0.05 per update) PPO took
