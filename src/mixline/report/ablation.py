@@ -149,8 +149,9 @@ def _band(ax, curves: list, color: str, name: str, rate: bool, hold_last: bool,
     ys = np.stack([np.interp(grid, x, y) for x, y in curves])
     m = ys.mean(0)
     ax.plot(grid, m, color=color, label=f"{name} ({len(curves)} seeds)")
-    for x, y in curves if each and len(curves) > 1 else ():
-        ax.plot(x, y, color=color, linewidth=0.7, alpha=0.5)
+    if each and len(curves) > 1:
+        for x, y in curves:
+            ax.plot(x, y, color=color, linewidth=0.7, alpha=0.5)
     if len(curves) > 1:
         half = T95.get(len(curves) - 1, 1.96) * ys.std(0, ddof=1) / math.sqrt(len(curves))
         lo, hi = m - half, m + half
